@@ -1,0 +1,1 @@
+"""Networks, belief models, planners, training, baselines and checkpoints."""

@@ -1,0 +1,95 @@
+"""The interface every hosted agent offers the service and the benchmark harness.
+
+An agent is stateless: the per-campaign belief is a flat dict of numpy arrays (so the
+service can serialise it into a snapshot and rebuild it by replaying the observation log).
+All points are in the agent frame of ``agents.space`` (unit cube, outcomes maximised).
+"""
+
+from __future__ import annotations
+
+import io
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import ClassVar
+
+import jax
+import numpy as np
+
+from agents.space import DesignSpace
+
+Belief = dict[str, np.ndarray]
+
+
+@dataclass(frozen=True)
+class PlanningBudget:
+    """Per-request planner budget; ``None`` keeps the agent's default."""
+
+    particles: int | None = None
+    depth: int | None = None
+
+
+@dataclass(frozen=True)
+class Proposal:
+    points: np.ndarray  # [count, frame_dim], valid (projected) frame points
+    candidate_index: np.ndarray | None = None  # [count] pool indices, pool campaigns only
+
+
+@dataclass(frozen=True)
+class BeliefSummary:
+    step: int  # observations absorbed so far
+    entropy: float  # differential entropy of the belief (nats)
+    consecutive_kl: float  # KL(b_t || b_{t-1}); 0 before the first observation
+    ood_score: float  # larger = the campaign looks less like what the agent knows
+    mean: np.ndarray  # predictive mean at the query points [Q], agent frame
+    std: np.ndarray  # predictive std at the query points [Q]
+
+
+class Agent(ABC):
+    """Stable id, a version that changes when its checkpoint changes, and five methods."""
+
+    id: ClassVar[str]
+    version: ClassVar[str] = "1"
+    description: ClassVar[str] = ""
+    design_spaces: ClassVar[str] = "any"  # shown by GET /v1/agents
+
+    def unsupported_reason(self, space: DesignSpace) -> str | None:
+        """``None`` if the agent can run campaigns on ``space``, else why not."""
+        return None
+
+    @abstractmethod
+    def init_belief(self, space: DesignSpace, seed: int) -> Belief: ...
+
+    @abstractmethod
+    def update(self, space: DesignSpace, belief: Belief, x: np.ndarray, y: float) -> Belief:
+        """Absorb one observation: frame point ``x`` [frame_dim], frame outcome ``y``."""
+
+    @abstractmethod
+    def propose(
+        self,
+        space: DesignSpace,
+        belief: Belief,
+        pending: np.ndarray,
+        count: int,
+        budget: PlanningBudget,
+        key: jax.Array,
+        excluded: np.ndarray | None = None,
+    ) -> Proposal:
+        """``count`` distinct experiments, planned as if ``pending`` [P, frame_dim] were
+        already running (their outcomes fantasised). ``excluded`` [N] bool marks pool
+        members that are measured or pending and must not be proposed."""
+
+    @abstractmethod
+    def summarize(self, space: DesignSpace, belief: Belief, query: np.ndarray) -> BeliefSummary:
+        """Diagnostics of the belief and the predictive at ``query`` [Q, frame_dim]."""
+
+
+def dumps_belief(belief: Belief) -> bytes:
+    """Serialise a belief for a snapshot (npz: portable, no pickle)."""
+    buffer = io.BytesIO()
+    np.savez(buffer, **{k: np.asarray(v) for k, v in belief.items()})
+    return buffer.getvalue()
+
+
+def loads_belief(blob: bytes) -> Belief:
+    with np.load(io.BytesIO(blob), allow_pickle=False) as data:
+        return {k: data[k] for k in data.files}

@@ -1,0 +1,1 @@
+"""Classic agents that need no training: GP Bayesian optimisation, bandit policies, random."""

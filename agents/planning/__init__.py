@@ -1,0 +1,1 @@
+"""Pure-JAX SMC planners (bootstrap, TRT-SMC, belief-SMC) and batch/pending helpers."""

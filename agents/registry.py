@@ -1,0 +1,29 @@
+"""Hosted agent ids -> agent objects. Ids are stable (DESIGN.md); an agent whose
+checkpoint is not shipped is simply absent."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from functools import cache
+
+from agents.base import Agent
+from agents.baselines.random import RandomAgent
+
+_FACTORIES: dict[str, Callable[[], Agent]] = {
+    "random": RandomAgent,
+}
+
+
+def register(agent_id: str, factory: Callable[[], Agent]) -> None:
+    _FACTORIES[agent_id] = factory
+
+
+@cache
+def get_agent(agent_id: str) -> Agent:
+    if agent_id not in _FACTORIES:
+        raise KeyError(f"unknown agent {agent_id!r}; hosted agents: {sorted(_FACTORIES)}")
+    return _FACTORIES[agent_id]()
+
+
+def agent_ids() -> list[str]:
+    return sorted(_FACTORIES)

@@ -1,0 +1,1 @@
+"""FastAPI app, database, job queue, planner executor, client, dashboard and CLI."""

@@ -1,0 +1,1 @@
+"""Pure-JAX task priors: what campaigns look like (training, tests, demos)."""
