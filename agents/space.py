@@ -178,7 +178,8 @@ class DesignSpace:
         missing = [n for n in self.names if n not in values]
         if missing:
             raise DesignSpaceError(where, f"missing parameter(s) {missing}")
-        return np.concatenate([p.encode(values[p.name], f"{where}.{p.name}") for p in self.parameters])
+        coords = [p.encode(values[p.name], f"{where}.{p.name}") for p in self.parameters]
+        return np.concatenate(coords)
 
     def decode(self, u: np.ndarray) -> dict[str, Any]:
         """Frame vector -> parameter dict (rounded, clipped, arg-maxed)."""

@@ -36,9 +36,15 @@ def bench() -> None:
 
 
 @app.command()
-def demo(steps: int = 20, dims: int = 2, seed: int = 0) -> None:
+def demo(
+    steps: int = typer.Option(20, help="experiments in the campaign"),
+    dims: int = typer.Option(2, help="parameters of the fourier task"),
+    seed: int = typer.Option(0, help="PRNG seed of task and agent"),
+) -> None:
     """A short simulated campaign: random search on the fourier prior, regret per step."""
-    _not_yet("demo")
+    from benchmarks.demo import run_demo
+
+    run_demo(steps=steps, dims=dims, seed=seed)
 
 
 @db.command("upgrade")
