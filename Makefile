@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)
-	$(BIN)/basil demo
+	$(BIN)/basil serve
 
 test: $(STAMP)
 	$(BIN)/ruff check .

@@ -2,25 +2,86 @@
 
 from __future__ import annotations
 
+import threading
+
 import typer
 
-app = typer.Typer(help="Basil: Bayes-adaptive experiment design for self-driving labs.",
-                  no_args_is_help=True, add_completion=False)
+app = typer.Typer(
+    help="Basil: Bayes-adaptive experiment design for self-driving labs.",
+    no_args_is_help=True,
+    add_completion=False,
+)
 db = typer.Typer(help="Database schema (Alembic).", no_args_is_help=True)
 keys = typer.Typer(help="API keys.", no_args_is_help=True)
+campaign = typer.Typer(help="Campaigns, straight from the database.", no_args_is_help=True)
 app.add_typer(db, name="db")
 app.add_typer(keys, name="keys")
+app.add_typer(campaign, name="campaign")
 
 
-def _not_yet(what: str) -> None:
+def _not_yet(what: str) -> None:  # for train and bench, owned elsewhere
     typer.echo(f"basil {what}: not implemented yet", err=True)
     raise typer.Exit(code=2)
 
 
 @app.command()
-def serve() -> None:
+def serve(
+    host: str = typer.Option(None, help="default: BASIL_HOST (127.0.0.1)"),
+    port: int = typer.Option(None, help="default: BASIL_PORT (8000)"),
+    workers: int = typer.Option(1, help="HTTP worker processes (PostgreSQL only)"),
+) -> None:
     """Start the HTTP API (SQLite under BASIL_DATA_DIR unless BASIL_DATABASE_URL is set)."""
-    _not_yet("serve")
+    import uvicorn
+
+    from service.db import upgrade
+    from service.settings import Settings
+
+    settings = Settings()
+    upgrade(settings.url)
+    if workers > 1 and settings.is_sqlite:
+        typer.echo("basil serve: several workers need PostgreSQL (BASIL_DATABASE_URL)", err=True)
+        raise typer.Exit(code=2)
+    uvicorn.run(
+        "service.app:create_app",
+        factory=True,
+        host=host or settings.host,
+        port=port or settings.port,
+        workers=workers,
+        log_level=settings.log_level,
+    )
+
+
+@app.command()
+def worker(
+    concurrency: int = typer.Option(1, help="jobs run at the same time by this process"),
+) -> None:
+    """Run asynchronous jobs: procrastinate on PostgreSQL, a polling loop on SQLite."""
+    from service.db import Database, upgrade
+    from service.jobs import InProcessWorker, procrastinate_app
+    from service.settings import Settings
+
+    settings = Settings()
+    upgrade(settings.url)
+    if settings.uses_procrastinate:
+        procrastinate_app(settings.url).run_worker(queues=["basil"], concurrency=concurrency)
+        return
+    runner = InProcessWorker(Database.from_url(settings.url), settings.job_poll_s)
+    runner.start()
+    try:
+        threading.Event().wait()
+    except KeyboardInterrupt:
+        runner.stop()
+
+
+@app.command()
+def openapi(
+    output: str = typer.Option("openapi.yaml", help="where to write the contract"),
+) -> None:
+    """Write the OpenAPI contract generated from the app (checked in as openapi.yaml)."""
+    from service.openapi import write_openapi
+
+    write_openapi(output)
+    typer.echo(f"wrote {output}")
 
 
 @app.command()
@@ -48,15 +109,71 @@ def demo(
 
 
 @db.command("upgrade")
-def db_upgrade() -> None:
+def db_upgrade(revision: str = typer.Argument("head")) -> None:
     """Migrate the database to the newest revision."""
-    _not_yet("db upgrade")
+    from service.db import upgrade
+    from service.settings import Settings
+
+    upgrade(Settings().url, revision)
+    typer.echo(f"database at {revision}")
 
 
 @keys.command("create")
-def keys_create() -> None:
-    """Create an API key."""
-    _not_yet("keys create")
+def keys_create(
+    name: str = typer.Option(..., help="who holds the key"),
+    project: str = typer.Option("default", help="the only project the key sees"),
+    scope: list[str] = typer.Option(["read", "propose", "observe"], help="repeatable"),
+) -> None:
+    """Create an API key directly in the database; prints it once."""
+    from service.db import Database, upgrade
+    from service.security import SCOPES, create_key
+    from service.settings import Settings
+
+    unknown = sorted(set(scope) - set(SCOPES))
+    if unknown:
+        typer.echo(f"unknown scope(s) {unknown}; choose from {list(SCOPES)}", err=True)
+        raise typer.Exit(code=2)
+    settings = Settings()
+    upgrade(settings.url)
+    database = Database.from_url(settings.url)
+    with database.write() as session:
+        _, key = create_key(session, name, project, scope)
+    typer.echo(key)
+
+
+@campaign.command("list")
+def campaign_list() -> None:
+    """Campaigns of every project."""
+    from rich.console import Console
+    from rich.table import Table
+    from sqlalchemy import select
+
+    from service.db import Database
+    from service.models import Campaign
+    from service.settings import Settings
+
+    table = Table("id", "name", "agent", "version", "archived")
+    with Database.from_url(Settings().url).read() as session:
+        for c in session.scalars(select(Campaign).order_by(Campaign.created_at)):
+            table.add_row(c.id, c.name, c.agent_id, str(c.version), str(c.archived))
+    Console().print(table)
+
+
+@campaign.command("replay")
+def campaign_replay(campaign_id: str) -> None:
+    """Rebuild the belief from the observation log and compare it with the snapshot."""
+    from service.campaigns import replay
+    from service.db import Database
+    from service.settings import Settings
+
+    report = replay(Database.from_url(Settings().url), campaign_id)
+    typer.echo(
+        f"campaign {report.campaign_id}: replayed {report.step} observations, snapshot at "
+        f"step {report.stored_step}, max |difference| {report.max_abs_diff:.3g}: "
+        + ("identical" if report.identical else "DIFFERENT")
+    )
+    if not report.identical:
+        raise typer.Exit(code=1)
 
 
 if __name__ == "__main__":

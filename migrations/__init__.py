@@ -1,0 +1,1 @@
+"""Alembic revisions of the Basil schema (``basil db upgrade`` applies them)."""

@@ -1,0 +1,115 @@
+"""Typed dependencies shared by the routers: the runtime, the caller and its scopes."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Annotated, Any
+
+from fastapi import Depends, Header, Request
+from fastapi.responses import JSONResponse
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+
+from service import idempotency
+from service.db import Database
+from service.errors import PROBLEM_JSON, Problem
+from service.jobs import InProcessWorker
+from service.schemas import DEFAULT_LIMIT, MAX_LIMIT
+from service.security import Authenticator, FailureLimiter, Principal
+from service.settings import Settings
+
+
+@dataclass
+class Runtime:
+    settings: Settings
+    db: Database
+    auth: Authenticator
+    limiter: FailureLimiter
+    worker: InProcessWorker | None
+
+
+def get_runtime(request: Request) -> Runtime:
+    return request.app.state.runtime
+
+
+RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
+_bearer = HTTPBearer(auto_error=False, description="an API key: `Authorization: Bearer <key>`")
+
+
+def get_principal(
+    request: Request,
+    runtime: RuntimeDep,
+    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
+) -> Principal:
+    address = request.client.host if request.client else "unknown"
+    wait = runtime.limiter.retry_after(address)
+    if wait is not None:
+        raise Problem(
+            429,
+            "too-many-failed-authentications",
+            "too many failed authentications from this address; wait and retry",
+            headers={"Retry-After": str(wait)},
+        )
+    principal = None
+    if credentials is not None:
+        with runtime.db.read() as session:
+            principal = runtime.auth.authenticate(session, credentials.credentials)
+    if principal is None:
+        runtime.limiter.fail(address)
+        raise Problem(
+            401,
+            "unauthorized",
+            "send a valid API key as 'Authorization: Bearer <key>'",
+            headers={"WWW-Authenticate": "Bearer"},
+        )
+    return principal
+
+
+def require(scope: str) -> Callable[..., Principal]:
+    def check(principal: Annotated[Principal, Depends(get_principal)]) -> Principal:
+        if not principal.allows(scope):
+            raise Problem(403, "missing-scope", f"this key lacks the {scope!r} scope")
+        return principal
+
+    return check
+
+
+Reader = Annotated[Principal, Depends(require("read"))]
+Proposer = Annotated[Principal, Depends(require("propose"))]
+Observer = Annotated[Principal, Depends(require("observe"))]
+Admin = Annotated[Principal, Depends(require("admin"))]
+IdempotencyKey = Annotated[
+    str | None,
+    Header(
+        alias="Idempotency-Key",
+        description="repeat-safe retries: same key + same body "
+        "-> the first response, nothing changed",
+    ),
+]
+
+
+def limit_param(limit: int = DEFAULT_LIMIT) -> int:
+    if not 1 <= limit <= MAX_LIMIT:
+        raise Problem(
+            422, "invalid-limit", f"limit: must be between 1 and {MAX_LIMIT}", field="limit"
+        )
+    return limit
+
+
+Limit = Annotated[int, Depends(limit_param)]
+
+
+def idempotent(
+    runtime: Runtime,
+    principal: Principal,
+    request: Request,
+    key: str | None,
+    body: Any,
+    action: Callable[..., dict[str, Any]],
+    status: int,
+) -> JSONResponse:
+    """Run ``action(finish)`` under the caller's Idempotency-Key (if any)."""
+    print_ = idempotency.fingerprint(request.method, request.url.path, body.model_dump_json())
+    code, out = idempotency.run(runtime.db, principal.key_id, key, print_, action, status)
+    media = PROBLEM_JSON if code >= 400 else "application/json"
+    return JSONResponse(out, status_code=code, media_type=media)

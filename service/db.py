@@ -1,0 +1,128 @@
+"""Engines, sessions and the one way to write: a transaction that serialises writers of a
+campaign in the database (``BEGIN IMMEDIATE`` on SQLite, ``SELECT ... FOR UPDATE`` on
+PostgreSQL) and bumps its version."""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+from sqlalchemy import Engine, create_engine, event, select, text
+from sqlalchemy.engine import make_url
+from sqlalchemy.orm import Session, sessionmaker
+
+import migrations
+from service.models import Campaign, utcnow
+
+MIGRATIONS_DIR = Path(next(iter(migrations.__path__))).resolve()  # works for editable installs too
+_IMMEDIATE = "basil_sqlite_immediate"
+
+
+def make_engine(url: str) -> Engine:
+    if not url.startswith("sqlite"):
+        return create_engine(url, pool_pre_ping=True, pool_size=10, max_overflow=20)
+    database = make_url(url).database
+    if database and database != ":memory:":
+        Path(database).parent.mkdir(parents=True, exist_ok=True)
+    engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 30})
+
+    @event.listens_for(engine, "connect")
+    def _configure(dbapi_connection, _record) -> None:
+        # Let SQLAlchemy, not the sqlite3 module, issue BEGIN (so it can be IMMEDIATE).
+        dbapi_connection.isolation_level = None
+        cursor = dbapi_connection.cursor()
+        cursor.execute("PRAGMA journal_mode=WAL")
+        cursor.execute("PRAGMA synchronous=NORMAL")
+        cursor.execute("PRAGMA foreign_keys=ON")
+        cursor.execute("PRAGMA busy_timeout=30000")
+        cursor.close()
+
+    @event.listens_for(engine, "begin")
+    def _begin(conn) -> None:
+        immediate = conn.get_execution_options().get(_IMMEDIATE, False)
+        conn.exec_driver_sql("BEGIN IMMEDIATE" if immediate else "BEGIN")
+
+    return engine
+
+
+@dataclass
+class Database:
+    """Two session factories over one pool: plain reads, and writes that take the lock."""
+
+    engine: Engine
+
+    def __post_init__(self) -> None:
+        self.is_sqlite = self.engine.dialect.name == "sqlite"
+        writer = self.engine.execution_options(**{_IMMEDIATE: True}) if self.is_sqlite else None
+        self._reads = sessionmaker(self.engine, expire_on_commit=False)
+        self._writes = sessionmaker(writer or self.engine, expire_on_commit=False)
+
+    @classmethod
+    def from_url(cls, url: str) -> Database:
+        return cls(make_engine(url))
+
+    @contextlib.contextmanager
+    def read(self) -> Iterator[Session]:
+        with self._reads() as session, session.begin():
+            yield session
+
+    @contextlib.contextmanager
+    def write(self) -> Iterator[Session]:
+        """One transaction; on SQLite it holds the database write lock from its start."""
+        with self._writes() as session, session.begin():
+            yield session
+
+    def ping(self) -> None:
+        with self.engine.connect() as conn:
+            conn.execute(text("SELECT 1"))
+
+    def dispose(self) -> None:
+        self.engine.dispose()
+
+
+def lock_campaign(session: Session, campaign_id: str) -> Campaign | None:
+    """The campaign row, locked for this transaction (a no-op clause on SQLite, where the
+    transaction already holds the write lock)."""
+    return session.scalars(
+        select(Campaign).where(Campaign.id == campaign_id).with_for_update()
+    ).one_or_none()
+
+
+def bump(campaign: Campaign) -> int:
+    campaign.version += 1
+    campaign.updated_at = utcnow()
+    return campaign.version
+
+
+def include_object(obj, name, type_, reflected, compare_to) -> bool:
+    """Alembic filter: procrastinate's tables are its own, not our models'."""
+    return not (type_ == "table" and name.startswith("procrastinate_"))
+
+
+def alembic_config(url: str):
+    from alembic.config import Config
+
+    config = Config(str(MIGRATIONS_DIR / "alembic.ini"))
+    config.set_main_option("script_location", str(MIGRATIONS_DIR))
+    config.set_main_option("sqlalchemy.url", url.replace("%", "%%"))
+    return config
+
+
+def upgrade(url: str, revision: str = "head") -> None:
+    """Migrate to ``revision``; safe when several processes start at once (the migration
+    runs inside one locked transaction)."""
+    from alembic import command
+
+    engine = make_engine(url)
+    try:
+        options = {_IMMEDIATE: True} if engine.dialect.name == "sqlite" else {}
+        with engine.execution_options(**options).begin() as conn:
+            if engine.dialect.name == "postgresql":
+                conn.execute(text("SELECT pg_advisory_xact_lock(4242424242)"))
+            config = alembic_config(url)
+            config.attributes["connection"] = conn
+            command.upgrade(config, revision)
+    finally:
+        engine.dispose()

@@ -1,0 +1,64 @@
+"""Concurrent writers on one campaign, on a real database, from several threads."""
+
+from __future__ import annotations
+
+import threading
+
+from sqlalchemy import select
+
+from service import campaigns
+from service.errors import Problem
+from service.models import Experiment
+from service.schemas import ObservationItem, ProposalRequest
+from tests.service.conftest import ADMIN, make_campaign, propose, space
+
+
+def _together(n: int, work) -> list:
+    barrier, results = threading.Barrier(n), [None] * n
+
+    def run(i: int) -> None:
+        barrier.wait()
+        try:
+            results[i] = work(i)
+        except Exception as error:  # collected and checked by the caller
+            results[i] = error
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(n)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return results
+
+
+def test_concurrent_proposals_never_hand_out_a_pending_slot_twice(client, db):
+    campaign = make_campaign(client, design_space=space(pool=40))
+    request = ProposalRequest(count=3)
+    results = _together(
+        6,
+        lambda i: campaigns.propose(
+            db, campaign["id"], request, proposed_by=f"thread-{i}", project_id=None
+        ),
+    )
+    assert all(isinstance(r, dict) for r in results), results
+    indices = [e["candidate_index"] for r in results for e in r["experiments"]]
+    assert len(indices) == len(set(indices)) == 18
+    assert sorted(r["version"] for r in results) == list(range(1, 7))
+    with db.read() as session:
+        numbers = session.scalars(
+            select(Experiment.number).where(Experiment.campaign_id == campaign["id"])
+        ).all()
+    assert sorted(numbers) == list(range(1, 19))
+
+
+def test_concurrent_results_for_one_experiment_complete_it_once(client, db):
+    campaign = make_campaign(client)
+    [experiment] = propose(client, campaign["id"], 1)
+    principal = client.app.state.runtime.auth.authenticate
+    with db.read() as session:
+        admin = principal(session, ADMIN["Authorization"].split()[1])
+    item = [ObservationItem(experiment_id=experiment["id"], value=1.0)]
+    results = _together(4, lambda i: campaigns.observe(db, admin, campaign["id"], item))
+    wins = [r for r in results if isinstance(r, dict)]
+    conflicts = [r for r in results if isinstance(r, Problem) and r.status == 409]
+    assert len(wins) == 1 and len(conflicts) == 3
