@@ -7,10 +7,20 @@ from collections.abc import Callable
 from functools import cache
 
 from agents.base import Agent
+from agents.baselines.bandits import BayesUCBBandit, ThompsonBandit, UCB1Bandit
+from agents.baselines.bayes_optimal import BayesOptimalBanditAgent
+from agents.baselines.gp_agents import GPExpectedImprovement, GPThompson, GPUpperConfidenceBound
 from agents.baselines.random import RandomAgent
 
 _FACTORIES: dict[str, Callable[[], Agent]] = {
     "random": RandomAgent,
+    "gp-ei": GPExpectedImprovement,
+    "gp-ucb": GPUpperConfidenceBound,
+    "gp-thompson": GPThompson,
+    "thompson": ThompsonBandit,
+    "bayes-ucb": BayesUCBBandit,
+    "ucb1": UCB1Bandit,
+    "bayes-optimal-bandit": BayesOptimalBanditAgent,
 }
 
 

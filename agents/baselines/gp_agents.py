@@ -1,0 +1,325 @@
+"""GP Bayesian optimisation agents: ``gp-ei`` (log-EI), ``gp-ucb``, ``gp-thompson``.
+
+Every proposal refits the GP (MAP hyperparameters, ``gp_model.fit``) on the standardised
+observations, fantasises the pending experiments with the Kriging believer (posterior mean
+as the outcome, hyperparameters kept), then fills the batch greedily, fantasising each pick
+before the next. The first ``initial_design`` experiments of a campaign come from one
+scrambled Sobol sequence seeded by the campaign seed (in pools: the nearest free members).
+
+Where the next point comes from:
+- finite pool: enumeration of the free members (excluded ones and earlier picks skipped);
+- box, integer, categorical: multi-start gradient ascent on the relaxed frame
+  (``acquisition.maximize``), then ``space.project`` rounds integers and snaps one-hot
+  blocks, and the projected end points are re-scored to pick the best one;
+- ``gp-thompson``: arg-max of one joint posterior sample over a candidate set of 384
+  projected uniform points plus 128 Gaussian perturbations (scale 0.05) of the 4 best
+  observations; in pools, over the whole pool (a random 512 free members in larger pools).
+
+The belief is ``{"x": [n, d], "y": [n], "seed": []}``; hyperparameters are not stored, so
+replaying the observation log rebuilds the same proposals.
+"""
+
+from __future__ import annotations
+
+from typing import ClassVar
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy.stats import qmc
+
+from agents.base import Agent, Belief, BeliefSummary, PlanningBudget, Proposal
+from agents.baselines import acquisition, gp_model
+from agents.baselines.gp_model import GPData, GPParams, GPPosterior
+from agents.space import DesignSpace
+
+THOMPSON_UNIFORM, THOMPSON_LOCAL, THOMPSON_ELITES, MAX_SAMPLE_SET = 384, 128, 4, 512
+REFERENCE_POINTS, OOD_WINDOW = 64, 3
+
+
+class Standardiser:
+    """Outcome standardisation fixed by the real observations of one request."""
+
+    def __init__(self, y: np.ndarray):
+        self.mean = float(np.mean(y)) if len(y) else 0.0
+        spread = float(np.std(y)) if len(y) > 1 else 0.0
+        self.scale = spread if spread > 1e-12 else 1.0
+
+    def __call__(self, y: np.ndarray) -> np.ndarray:
+        return (y - self.mean) / self.scale
+
+
+def _rng(key: jax.Array) -> np.random.Generator:
+    return np.random.default_rng(np.asarray(jax.random.key_data(key)).ravel())
+
+
+def _sobol(space: DesignSpace, seed: int, start: int, count: int) -> np.ndarray:
+    """Points ``start .. start + count`` of the campaign's scrambled Sobol sequence."""
+    total = start + count
+    sampler = qmc.Sobol(space.frame_dim, scramble=True, seed=seed)
+    points = sampler.random_base2(max(int(np.ceil(np.log2(max(total, 2)))), 1))
+    return space.project(points[start:total])
+
+
+def _reference_set(space: DesignSpace) -> np.ndarray:
+    """Fixed points at which entropy and KL are measured: the pool (first members) or Sobol."""
+    if space.is_pool:
+        return space.pool[:REFERENCE_POINTS]
+    return _sobol(space, 0, 0, REFERENCE_POINTS)
+
+
+def _same_point(a: np.ndarray, chosen: list[np.ndarray]) -> bool:
+    return any(np.allclose(a, c, atol=1e-6) for c in chosen)
+
+
+def _noisy_gaussian(post: GPPosterior, ref: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Mean and covariance of fresh noisy outcomes at ``ref``."""
+    mean, _ = gp_model.predict(post, ref)
+    cov = gp_model.covariance(post, ref) + jnp.exp(post.params.log_noise) * jnp.eye(len(ref))
+    return mean, cov
+
+
+def _posterior_of_first(params: GPParams, data: GPData, m: jax.Array) -> GPPosterior:
+    """Posterior given the first ``m`` rows of the buffer only."""
+    index = jnp.arange(data.mask.shape[0])
+    return gp_model.condition(params, data._replace(mask=(index < m).astype(jnp.float32)))
+
+
+@jax.jit
+def _summary(params: GPParams, data: GPData, n: jax.Array, ref: jax.Array, query: jax.Array):
+    """Predictive at ``query``; entropy and KL(b_n || b_{n-1}) of noisy outcomes at ``ref``."""
+    now, before = _posterior_of_first(params, data, n), _posterior_of_first(params, data, n - 1)
+    q_mean, q_var = gp_model.predict(now, query)
+    mean_now, cov_now = _noisy_gaussian(now, ref)
+    mean_before, cov_before = _noisy_gaussian(before, ref)
+    chol_now, chol_before = jnp.linalg.cholesky(cov_now), jnp.linalg.cholesky(cov_before)
+    log_det_now = 2.0 * jnp.sum(jnp.log(jnp.diag(chol_now)))
+    log_det_before = 2.0 * jnp.sum(jnp.log(jnp.diag(chol_before)))
+    size = ref.shape[0]
+    entropy = 0.5 * (log_det_now + size * (1.0 + jnp.log(2.0 * jnp.pi)))
+    whitened = jax.scipy.linalg.solve_triangular(chol_before, chol_now, lower=True)
+    offset = jax.scipy.linalg.solve_triangular(chol_before, mean_before - mean_now, lower=True)
+    kl = 0.5 * (jnp.sum(whitened**2) + offset @ offset - size + log_det_before - log_det_now)
+    return q_mean, q_var, entropy, kl
+
+
+@jax.jit
+def _surprise(params: GPParams, data: GPData, n: jax.Array) -> jax.Array:
+    """Mean negative log predictive density of the last ``OOD_WINDOW`` of ``n`` rows, each
+    under the posterior of the rows before it."""
+
+    def one(i: jax.Array) -> jax.Array:
+        mean, var = gp_model.predict(_posterior_of_first(params, data, i), data.x[i][None])
+        var = var[0] + jnp.exp(params.log_noise)
+        return 0.5 * ((data.y[i] - mean[0]) ** 2 / var + jnp.log(2.0 * jnp.pi * var))
+
+    return jnp.mean(jax.vmap(one)(n - 1 - jnp.arange(OOD_WINDOW)))
+
+
+class GPAgent(Agent):
+    """Shared model fitting, batching and search; subclasses pick the acquisition."""
+
+    design_spaces = "any box, integer, categorical, pool"
+    kind: ClassVar[str]
+
+    def __init__(
+        self,
+        beta: float = 2.0,
+        initial_design: int = 2,
+        fit_restarts: int = 4,
+        fit_steps: int = 100,
+    ):
+        self.beta = beta
+        self.initial_design = initial_design
+        self.fit_restarts = fit_restarts
+        self.fit_steps = fit_steps
+
+    def init_belief(self, space: DesignSpace, seed: int) -> Belief:
+        return {"x": np.zeros((0, space.frame_dim)), "y": np.zeros((0,)), "seed": np.array(seed)}
+
+    def update(self, space: DesignSpace, belief: Belief, x: np.ndarray, y: float) -> Belief:
+        return {
+            "x": np.vstack([belief["x"], np.asarray(x, float)[None]]),
+            "y": np.append(belief["y"], float(y)),
+            "seed": belief["seed"],
+        }
+
+    def _fit(self, belief: Belief, extra: int, key: jax.Array) -> GPPosterior:
+        """Posterior on the standardised observations, with room for ``extra`` fantasies."""
+        x, y = belief["x"], belief["y"]
+        data = gp_model.pad(x, Standardiser(y)(y), gp_model.capacity(len(y) + extra))
+        if len(y) == 0:
+            return gp_model.condition(gp_model.default_params(x.shape[1]), data)
+        params = gp_model.fit(data, key, restarts=self.fit_restarts, steps=self.fit_steps)
+        return gp_model.condition(params, data)
+
+    def propose(
+        self,
+        space: DesignSpace,
+        belief: Belief,
+        pending: np.ndarray,
+        count: int,
+        budget: PlanningBudget,
+        key: jax.Array,
+        excluded: np.ndarray | None = None,
+    ) -> Proposal:
+        pending = np.asarray(pending, float).reshape(-1, space.frame_dim)
+        free = np.ones(len(space.pool), bool) if space.is_pool else None
+        if free is not None and excluded is not None:
+            free &= ~np.asarray(excluded, bool)
+        if free is not None and free.sum() < count:
+            raise ValueError(f"only {int(free.sum())} unused candidates left, {count} requested")
+        n = len(belief["y"])
+        if n < self.initial_design:
+            points = _sobol(space, int(belief["seed"]), n + len(pending), count)
+            if free is None:
+                return Proposal(points)
+            return self._nearest_free(space, points, free)
+        fit_key, search_key = jax.random.split(key)
+        post = self._fit(belief, len(pending) + count, fit_key)
+        for x in pending:
+            post = gp_model.believe(post, jnp.asarray(x, jnp.float32))
+        chosen: list[np.ndarray] = []
+        indices: list[int] = []
+        for slot_key in jax.random.split(search_key, count):
+            if free is None:
+                x = self._search_box(space, post, belief, chosen, slot_key)
+            else:
+                index = self._search_pool(space, post, free, slot_key)
+                free[index] = False
+                indices.append(index)
+                x = space.pool[index]
+            chosen.append(x)
+            post = gp_model.believe(post, jnp.asarray(x, jnp.float32))
+        return Proposal(np.stack(chosen), np.array(indices) if free is not None else None)
+
+    def _nearest_free(self, space: DesignSpace, points: np.ndarray, free: np.ndarray) -> Proposal:
+        indices = []
+        for point in points:
+            distance = np.where(free, np.sum((space.pool - point) ** 2, axis=1), np.inf)
+            index = int(np.argmin(distance))
+            free[index] = False
+            indices.append(index)
+        return Proposal(space.pool[indices], np.array(indices))
+
+    def _search_pool(
+        self, space: DesignSpace, post: GPPosterior, free: np.ndarray, key: jax.Array
+    ) -> int:
+        """Scores a fixed-shape set (the whole pool, or 512 free members for Thompson in
+        larger pools, padded by repetition) so one compiled function serves every pick."""
+        candidates = np.arange(len(space.pool))
+        if self.kind == "thompson":
+            subset_key, sample_key = jax.random.split(key)
+            if len(candidates) > MAX_SAMPLE_SET:
+                order = _rng(subset_key).permutation(np.flatnonzero(free))
+                candidates = np.resize(order, MAX_SAMPLE_SET)
+            points = jnp.asarray(space.pool[candidates], jnp.float32)
+            values = np.asarray(_joint_sample(post, points, sample_key))
+        else:
+            points = jnp.asarray(space.pool[candidates], jnp.float32)
+            values = np.asarray(acquisition.evaluate(post, points, self.kind, self.beta))
+        values = np.where(free[candidates], values, -np.inf)
+        return int(candidates[int(np.argmax(values))])
+
+    def _search_box(
+        self,
+        space: DesignSpace,
+        post: GPPosterior,
+        belief: Belief,
+        chosen: list[np.ndarray],
+        key: jax.Array,
+    ) -> np.ndarray:
+        """Best projected point not already in the batch (a random valid one if all are)."""
+        search_key, sample_key, fallback_key = jax.random.split(key, 3)
+        if self.kind == "thompson":
+            candidates = self._thompson_candidates(space, belief, search_key)
+            values = _joint_sample(post, jnp.asarray(candidates, jnp.float32), sample_key)
+        else:
+            incumbent = jnp.asarray(belief["x"][np.argmax(belief["y"])], jnp.float32)
+            relaxed, _ = acquisition.maximize(post, incumbent, search_key, self.kind, self.beta)
+            candidates = space.project(np.asarray(relaxed, float))
+            values = acquisition.evaluate(
+                post, jnp.asarray(candidates, jnp.float32), self.kind, self.beta
+            )
+        for index in np.argsort(-np.asarray(values)):
+            if not _same_point(candidates[index], chosen):
+                return candidates[index]
+        rng = _rng(fallback_key)
+        fallback = space.project(rng.uniform(size=(64, space.frame_dim)))
+        fresh = [p for p in fallback if not _same_point(p, chosen)]
+        return fresh[0] if fresh else fallback[0]
+
+    def _thompson_candidates(
+        self, space: DesignSpace, belief: Belief, key: jax.Array
+    ) -> np.ndarray:
+        rng = _rng(key)
+        elites = belief["x"][np.argsort(-belief["y"])[:THOMPSON_ELITES]]
+        local = elites[rng.integers(len(elites), size=THOMPSON_LOCAL)]
+        local = local + 0.05 * rng.standard_normal(local.shape)
+        uniform = rng.uniform(size=(THOMPSON_UNIFORM, space.frame_dim))
+        return space.project(np.concatenate([uniform, local]))
+
+    def summarize(self, space: DesignSpace, belief: Belief, query: np.ndarray) -> BeliefSummary:
+        """Mean and latent std at ``query`` in frame outcome units. Entropy: differential
+        entropy of fresh noisy outcomes at a fixed reference set (the first 64 pool members,
+        or 64 Sobol points). Consecutive KL: KL(b_n || b_{n-1}) of that same Gaussian, both
+        posteriors with the current hyperparameters and standardisation (0 before the first
+        observation). OOD: mean negative log predictive density of the last 3 observations,
+        each predicted from the ones before it by the GP fitted (hyperparameters and
+        standardisation) on the observations before all three; 0 until that fit has 2."""
+        n = len(belief["y"])
+        key = jax.random.key(int(belief["seed"]))
+        post = self._fit(belief, 0, key)
+        standardiser = Standardiser(belief["y"])
+        ref = jnp.asarray(_reference_set(space), jnp.float32)
+        query = jnp.asarray(np.asarray(query, float).reshape(-1, space.frame_dim), jnp.float32)
+        mean, var, entropy, kl = _summary(post.params, post.data, jnp.asarray(n), ref, query)
+        return BeliefSummary(
+            step=n,
+            entropy=float(entropy) + len(ref) * np.log(standardiser.scale),
+            consecutive_kl=float(kl) if n > 0 else 0.0,
+            ood_score=self._ood_score(belief, key),
+            mean=np.asarray(mean, float) * standardiser.scale + standardiser.mean,
+            std=np.sqrt(np.asarray(var, float)) * standardiser.scale,
+        )
+
+    def _ood_score(self, belief: Belief, key: jax.Array) -> float:
+        n = len(belief["y"])
+        known = n - OOD_WINDOW
+        if known < 2:
+            return 0.0
+        x, y = belief["x"], belief["y"]
+        standardise = Standardiser(y[:known])
+        size = gp_model.capacity(n)
+        params = gp_model.fit(
+            gp_model.pad(x[:known], standardise(y[:known]), size),
+            key,
+            restarts=self.fit_restarts,
+            steps=self.fit_steps,
+        )
+        return float(_surprise(params, gp_model.pad(x, standardise(y), size), jnp.asarray(n)))
+
+
+@jax.jit
+def _joint_sample(post: GPPosterior, candidates: jax.Array, key: jax.Array) -> jax.Array:
+    return gp_model.sample_joint(post, candidates, key)
+
+
+class GPExpectedImprovement(GPAgent):
+    id = "gp-ei"
+    description = "GP Bayesian optimisation with log expected improvement"
+    kind = "ei"
+
+
+class GPUpperConfidenceBound(GPAgent):
+    """mean + sqrt(beta) * std with beta = 2 by default (BoTorch's UCB convention)."""
+
+    id = "gp-ucb"
+    description = "GP Bayesian optimisation with the upper confidence bound"
+    kind = "ucb"
+
+
+class GPThompson(GPAgent):
+    id = "gp-thompson"
+    description = "GP Bayesian optimisation with Thompson sampling"
+    kind = "thompson"
