@@ -10,7 +10,7 @@ from __future__ import annotations
 import io
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import ClassVar, NamedTuple
 
 import jax
 import numpy as np
@@ -42,6 +42,18 @@ class BeliefSummary:
     ood_score: float  # larger = the campaign looks less like what the agent knows
     mean: np.ndarray  # predictive mean at the query points [Q], agent frame
     std: np.ndarray  # predictive std at the query points [Q]
+
+
+class ProposalRequest(NamedTuple):
+    """The arguments of one ``Agent.propose`` call, for merged execution."""
+
+    space: DesignSpace
+    belief: Belief
+    pending: np.ndarray
+    count: int
+    budget: PlanningBudget
+    key: jax.Array
+    excluded: np.ndarray | None = None
 
 
 class Agent(ABC):
@@ -77,6 +89,11 @@ class Agent(ABC):
         """``count`` distinct experiments, planned as if ``pending`` [P, frame_dim] were
         already running (their outcomes fantasised). ``excluded`` [N] bool marks pool
         members that are measured or pending and must not be proposed."""
+
+    def propose_many(self, requests: list[ProposalRequest]) -> list[Proposal]:
+        """Several campaigns' proposals at once. Agents whose planner vmaps over roots
+        override this so the executor can merge concurrent requests into one call."""
+        return [self.propose(*request) for request in requests]
 
     @abstractmethod
     def summarize(self, space: DesignSpace, belief: Belief, query: np.ndarray) -> BeliefSummary:
