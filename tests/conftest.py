@@ -11,34 +11,12 @@ settings.load_profile("basil")
 
 
 # --- databases: every storage test runs on SQLite and, when CI provides one, PostgreSQL ---
-import uuid  # noqa: E402
-
 import pytest  # noqa: E402
+
+from benchmarks.server_process import scratch_postgres_database  # noqa: E402
 
 POSTGRES_URL = os.environ.get("BASIL_TEST_POSTGRES_URL")
 DATABASES = ["sqlite"] + (["postgresql"] if POSTGRES_URL else [])
-
-
-def _fresh_postgres_database() -> tuple[str, str]:
-    """Create an empty database beside the CI one; returns (url, name)."""
-    import psycopg
-    from sqlalchemy.engine import make_url
-
-    base = make_url(POSTGRES_URL)
-    name = f"basil_test_{uuid.uuid4().hex[:12]}"
-    dsn = base.set(drivername="postgresql").render_as_string(hide_password=False)
-    with psycopg.connect(dsn, autocommit=True) as conn:
-        conn.execute(f'CREATE DATABASE "{name}"')
-    return base.set(database=name).render_as_string(hide_password=False), name
-
-
-def _drop_postgres_database(name: str) -> None:
-    import psycopg
-    from sqlalchemy.engine import make_url
-
-    dsn = make_url(POSTGRES_URL).set(drivername="postgresql").render_as_string(hide_password=False)
-    with psycopg.connect(dsn, autocommit=True) as conn:
-        conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
 
 
 @pytest.fixture(params=DATABASES)
@@ -47,8 +25,5 @@ def database_url(request, tmp_path):
     if request.param == "sqlite":
         yield f"sqlite:///{tmp_path / 'basil.db'}"
         return
-    url, name = _fresh_postgres_database()
-    try:
+    with scratch_postgres_database(POSTGRES_URL) as url:
         yield url
-    finally:
-        _drop_postgres_database(name)
