@@ -6,11 +6,14 @@ import threading
 
 import typer
 
+from benchmarks.harness import bench
+
 app = typer.Typer(
     help="Basil: Bayes-adaptive experiment design for self-driving labs.",
     no_args_is_help=True,
     add_completion=False,
 )
+app.command("bench")(bench)
 db = typer.Typer(help="Database schema (Alembic).", no_args_is_help=True)
 keys = typer.Typer(help="API keys.", no_args_is_help=True)
 campaign = typer.Typer(help="Campaigns, straight from the database.", no_args_is_help=True)
@@ -19,7 +22,7 @@ app.add_typer(keys, name="keys")
 app.add_typer(campaign, name="campaign")
 
 
-def _not_yet(what: str) -> None:  # for train and bench, owned elsewhere
+def _not_yet(what: str) -> None:  # for train, owned elsewhere
     typer.echo(f"basil {what}: not implemented yet", err=True)
     raise typer.Exit(code=2)
 
@@ -88,12 +91,6 @@ def openapi(
 def train() -> None:
     """Train a shipped agent and write its checkpoint and model card."""
     _not_yet("train")
-
-
-@app.command()
-def bench() -> None:
-    """Run campaigns of several agents on the same tasks and report regret and latency."""
-    _not_yet("bench")
 
 
 @app.command()
