@@ -11,6 +11,8 @@ from agents.baselines.bandits import BayesUCBBandit, ThompsonBandit, UCB1Bandit
 from agents.baselines.bayes_optimal import BayesOptimalBanditAgent
 from agents.baselines.gp_agents import GPExpectedImprovement, GPThompson, GPUpperConfidenceBound
 from agents.baselines.random import RandomAgent
+from agents.trained.varibased import VariBAsEDAgent, VariBAsEDBanditAgent
+from agents.trained.varibased import available as checkpoint_shipped
 
 _FACTORIES: dict[str, Callable[[], Agent]] = {
     "random": RandomAgent,
@@ -22,6 +24,10 @@ _FACTORIES: dict[str, Callable[[], Agent]] = {
     "ucb1": UCB1Bandit,
     "bayes-optimal-bandit": BayesOptimalBanditAgent,
 }
+# Trained agents are hosted only when their checkpoint is shipped in agents/checkpoints/.
+_FACTORIES.update(
+    {a.id: a for a in (VariBAsEDAgent, VariBAsEDBanditAgent) if checkpoint_shipped(a.checkpoint)}
+)
 
 
 def register(agent_id: str, factory: Callable[[], Agent]) -> None:

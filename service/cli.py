@@ -22,11 +22,6 @@ app.add_typer(keys, name="keys")
 app.add_typer(campaign, name="campaign")
 
 
-def _not_yet(what: str) -> None:  # for train, owned elsewhere
-    typer.echo(f"basil {what}: not implemented yet", err=True)
-    raise typer.Exit(code=2)
-
-
 @app.command()
 def serve(
     host: str = typer.Option(None, help="default: BASIL_HOST (127.0.0.1)"),
@@ -87,10 +82,39 @@ def openapi(
     typer.echo(f"wrote {output}")
 
 
+TRAINABLE = ("varibased", "varibased-bandit", "rl2")
+
+
 @app.command()
-def train() -> None:
-    """Train a shipped agent and write its checkpoint and model card."""
-    _not_yet("train")
+def train(
+    agent: str = typer.Option("varibased-bandit", help=f"one of {', '.join(TRAINABLE)}"),
+    steps: int = typer.Option(100_000, help="environment steps (rl2: PPO updates)"),
+    seed: int = typer.Option(0, help="PRNG seed of initialisation and training tasks"),
+    minutes: float = typer.Option(30.0, help="wall-clock limit"),
+    particles: int = typer.Option(16, help="planner particles while acting (VariBAsED)"),
+    depth: int = typer.Option(2, help="planner depth while acting (VariBAsED)"),
+    resume: bool = typer.Option(False, help="continue from the saved training state"),
+) -> None:
+    """Train a shipped agent; writes its checkpoint and model card to agents/checkpoints/."""
+    if agent not in TRAINABLE:
+        raise typer.BadParameter(f"must be one of {list(TRAINABLE)}", param_hint="--agent")
+    if agent == "rl2":
+        from agents.training.rl2 import main as train_rl2
+
+        train_rl2(["--updates", str(steps), "--seed", str(seed), "--minutes", str(minutes)])
+        return
+    from agents.training.train import train as train_varibased
+
+    path = train_varibased(
+        agent=agent,
+        steps=steps,
+        seed=seed,
+        minutes=minutes,
+        particles=particles,
+        depth=depth,
+        resume=resume,
+    )
+    typer.echo(f"checkpoint written to {path}")
 
 
 @app.command()

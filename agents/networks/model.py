@@ -1,0 +1,179 @@
+"""The belief-agent network: embeddings -> sequence model -> Gaussian belief -> heads.
+
+One flax module bundles every part the training loss, the planner and the hosted agents
+need; each part is a method, called with ``net.apply(params, ..., method="name")``.
+Unbatched shapes below (``vmap`` adds batch axes):
+
+- ``encode_step(carry, action [A], outcome [], state [S], reset [])`` -> ``(carry, belief)``
+  consumes the previous action and its outcome together with the current state and returns
+  the belief ``b_q(M | phi_t)`` used to choose the next action;
+- ``encode(carry, actions [T, A], outcomes [T], states [T, S], resets [T])`` is the same over
+  a window, resets included, in one scan;
+- ``policy(latent [L], state [S])`` -> box ``Gaussian`` (pre-tanh) or categorical logits [A];
+- ``value(latent, state)`` -> [], ``outcome(latent, state, action)`` -> ``Gaussian`` of the
+  outcome y (scalar mean/log_std), ``next_state(latent, state, action)`` -> ``Gaussian`` [S];
+- ``candidate_scores(latent, state, candidates [N, A])`` -> [N] (finite pools).
+
+Actions are unit-cube points [A] for a box (A = D_max, padded) and one-hot vectors [A] for
+categorical choices (A = k_max). The carry has no batch axis; ``initial_carry(config)`` gives
+the carry of a fresh task.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+from dataclasses import dataclass
+from typing import Literal
+
+import flax.linen as nn
+import flax.serialization
+import jax
+import jax.numpy as jnp
+
+from agents.networks.heads import LOG_STD_MAX, LOG_STD_MIN, MLP, Gaussian, GaussianHead, ScalarHead
+from agents.networks.sequence import SEQUENCE_MODELS, Carry
+
+ActionKind = Literal["box", "categorical"]
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    action_kind: ActionKind
+    action_dim: int  # D_max (box) or k_max (categorical)
+    state_dim: int
+    sequence: Literal["s5", "lstm"] = "s5"
+    features: int = 64  # sequence model width
+    state_size: int = 32  # S5 complex state per layer
+    num_layers: int = 4
+    latent_dim: int = 32
+    embed_widths: tuple[int, ...] = (128, 64, 32)
+    head_widths: tuple[int, ...] = (128, 64, 32)
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_json(cls, data: dict) -> NetworkConfig:
+        data = dict(data)
+        for name in ("embed_widths", "head_widths"):
+            data[name] = tuple(data[name])
+        return cls(**data)
+
+
+def _sequence_model(config: NetworkConfig) -> nn.Module:
+    if config.sequence == "s5":
+        return SEQUENCE_MODELS["s5"](config.features, config.state_size, config.num_layers)
+    return SEQUENCE_MODELS["lstm"](config.features)
+
+
+def initial_carry(config: NetworkConfig) -> Carry:
+    return _sequence_model(config).initial_carry()
+
+
+class BeliefAgentNet(nn.Module):
+    config: NetworkConfig
+
+    def setup(self):
+        c = self.config
+        self.embed_action = MLP(c.embed_widths)
+        self.embed_outcome = MLP(c.embed_widths)
+        self.embed_state = MLP(c.embed_widths)
+        self.sequence_model = _sequence_model(c)
+        self.belief_head = nn.Dense(2 * c.latent_dim)
+        if c.action_kind == "box":
+            self.policy_head = GaussianHead(c.action_dim, c.head_widths)
+        else:
+            self.policy_head = nn.Sequential([MLP(c.head_widths), nn.Dense(c.action_dim)])
+        self.value_head = ScalarHead(c.head_widths)
+        self.outcome_head = GaussianHead(1, c.head_widths)
+        self.state_head = GaussianHead(c.state_dim, c.head_widths)
+        self.candidate_head = ScalarHead(c.head_widths)
+
+    def _inputs(self, action, outcome, state):
+        return jnp.concatenate(
+            [
+                self.embed_action(action),
+                self.embed_outcome(outcome[..., None]),
+                self.embed_state(state),
+            ],
+            axis=-1,
+        )
+
+    def _belief(self, hidden: jax.Array) -> Gaussian:
+        mean, log_std = jnp.split(self.belief_head(hidden), 2, axis=-1)
+        return Gaussian(mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX))
+
+    def encode_step(self, carry, action, outcome, state, reset):
+        carry, hidden = self.sequence_model.step(carry, self._inputs(action, outcome, state), reset)
+        return carry, self._belief(hidden)
+
+    def encode(self, carry, actions, outcomes, states, resets):
+        carry, hidden = self.sequence_model(carry, self._inputs(actions, outcomes, states), resets)
+        return carry, self._belief(hidden)
+
+    def _context(self, latent, state):
+        return jnp.concatenate([latent, self.embed_state(state)], axis=-1)
+
+    def policy(self, latent, state):
+        return self.policy_head(self._context(latent, state))
+
+    def value(self, latent, state):
+        return self.value_head(self._context(latent, state))
+
+    def outcome(self, latent, state, action) -> Gaussian:
+        x = jnp.concatenate([self._context(latent, state), self.embed_action(action)], axis=-1)
+        dist = self.outcome_head(x)
+        return Gaussian(dist.mean[..., 0], dist.log_std[..., 0])
+
+    def next_state(self, latent, state, action) -> Gaussian:
+        x = jnp.concatenate([self._context(latent, state), self.embed_action(action)], axis=-1)
+        return self.state_head(x)
+
+    def candidate_scores(self, latent, state, candidates):
+        context = self._context(latent, state)
+        context = jnp.broadcast_to(context, candidates.shape[:-1] + context.shape[-1:])
+        return self.candidate_head(jnp.concatenate([context, self.embed_action(candidates)], -1))
+
+    def __call__(self, carry, actions, outcomes, states, resets):
+        """Touches every part once (for ``init``); returns the beliefs over the window."""
+        carry, belief = self.encode(carry, actions, outcomes, states, resets)
+        latent = belief.mean
+        self.policy(latent, states)
+        self.value(latent, states)
+        self.outcome(latent, states, actions)
+        self.next_state(latent, states, actions)
+        self.candidate_scores(latent[0], states[0], actions)
+        return carry, belief
+
+
+def _init(config: NetworkConfig, key: jax.Array):
+    window = 2  # any length: parameter shapes do not depend on it
+    actions = jnp.zeros((window, config.action_dim))
+    states = jnp.zeros((window, config.state_dim))
+    zeros = jnp.zeros((window,))
+    return BeliefAgentNet(config).init(
+        key, initial_carry(config), actions, zeros, states, zeros.astype(bool)
+    )
+
+
+def init_params(config: NetworkConfig, key: jax.Array):
+    """Fresh parameters (one jit-compiled init)."""
+    return jax.jit(_init, static_argnums=0)(config, key)
+
+
+def params_to_bytes(config: NetworkConfig, params) -> bytes:
+    """Checkpoint bytes: msgpack of the config (JSON) and the parameters."""
+    params = flax.serialization.to_state_dict(params)
+    return flax.serialization.msgpack_serialize(
+        {"config": json.dumps(config.to_json()), "params": params}
+    )
+
+
+def params_from_bytes(blob: bytes):
+    """Inverse of ``params_to_bytes``: ``(config, params)``; needs no network access."""
+    state = flax.serialization.msgpack_restore(blob)
+    config = NetworkConfig.from_json(json.loads(state["config"]))
+    template = jax.eval_shape(functools.partial(_init, config), jax.random.key(0))  # shapes only
+    return config, flax.serialization.from_state_dict(template, state["params"])

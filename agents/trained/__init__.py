@@ -1,0 +1,1 @@
+"""Hosted agents that load a shipped checkpoint from ``agents/checkpoints/``."""

@@ -1,0 +1,340 @@
+"""Hosted VariBAsED agents: a shipped checkpoint, its belief model and the belief-SMC planner.
+
+- ``varibased``: continuous/integer campaigns of 1..D_max parameters (D_max = 4), boxes or
+  finite pools. One padded model serves every D: frame points are padded with zeros to D_max
+  and a mask in the state tells the network which coordinates exist.
+- ``varibased-bandit``: one categorical parameter with 2..k_max (5) arms, binary outcomes.
+
+The belief is the sequence-model carry and everything the planner's state needs, as numpy
+arrays; ``update`` is one jit-compiled sequence-model step. Outcomes enter the network
+standardised with the statistics the model card records for the training prior the agent
+is told to assume (``prior``; for real campaigns, the outcome scale is the caller's to
+match). ``propose`` fantasises pending experiments and earlier batch items with outcomes
+sampled from the agent's own predictive, then plans with belief-SMC; the root estimate's
+most probable atom is proposed. Over a pool the atoms are unused candidates drawn by the
+policy density (repeats within one imagined path are allowed).
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+from pathlib import Path
+from typing import ClassVar
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from agents.base import Agent, Belief, BeliefSummary, PlanningBudget, Proposal
+from agents.networks.heads import Gaussian, box_log_prob, gaussian_entropy, gaussian_kl
+from agents.networks.model import BeliefAgentNet, initial_carry, params_from_bytes
+from agents.planning.model import Model
+from agents.planning.smc import SMCConfig, run_smc
+from agents.space import DesignSpace
+from agents.training.belief_model import BeliefPlanning, HyperState
+from agents.training.tasks import Features, Group, family_from_json
+
+CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
+DEFAULT_PARTICLES, DEFAULT_DEPTH = 64, 4
+
+
+def checkpoint_paths(name: str, directory: Path = CHECKPOINTS) -> tuple[Path, Path]:
+    return directory / f"{name}.msgpack", directory / f"{name}.json"
+
+
+def available(name: str, directory: Path = CHECKPOINTS) -> bool:
+    return all(p.exists() for p in checkpoint_paths(name, directory))
+
+
+def smc_config(budget: PlanningBudget) -> SMCConfig:
+    return SMCConfig(
+        num_particles=budget.particles or DEFAULT_PARTICLES,
+        depth=budget.depth or DEFAULT_DEPTH,
+        resampling_period=2,
+        temperature=0.1,
+        message_passing=True,
+    )
+
+
+def pool_model(planning: BeliefPlanning) -> Model:
+    """Plan over a finite pool: ``params = (net_params, pool [N, A], free [N] bool)``,
+    actions are candidate indices drawn by the policy density over the free candidates."""
+
+    def logits(params, state):
+        net_params, pool, free = params
+        dist = planning.policy(net_params, state)
+        scores = jax.vmap(box_log_prob, (None, 0, None))(dist, pool, state.features.mask)
+        return jnp.where(free, scores, -jnp.inf)
+
+    def sample_actions(params, key, state, num):
+        return jax.random.categorical(key, logits(params, state), shape=(num,))
+
+    def log_prior(params, state, action):
+        return jax.nn.log_softmax(logits(params, state))[action]
+
+    def value(params, state):
+        return planning.model.value(params[0], state)
+
+    def step(params, key, state, action):
+        return planning.model.step(params[0], key, state, params[1][action])
+
+    return Model(sample_actions, log_prior, None, value, step)
+
+
+class _Trained(Agent):
+    """Shared loading, belief (de)serialisation, update, planning and summaries."""
+
+    checkpoint: ClassVar[str]
+
+    def __init__(self, directory: Path = CHECKPOINTS, prior: str | None = None):
+        weights, card_path = checkpoint_paths(self.checkpoint, Path(directory))
+        self.card = json.loads(card_path.read_text())
+        net_config, self.params = params_from_bytes(weights.read_bytes())
+        self.family = family_from_json(self.card["prior"])
+        self.net = BeliefAgentNet(net_config)
+        self.planning = BeliefPlanning(self.net, self.family)
+        self.pool_model = pool_model(self.planning)
+        self.prior = prior or self.family.groups[0].prior
+        self.ood = self.card["ood_statistics"]
+        self.version = self.card["date"]
+        self._carry_tree = jax.tree.structure(initial_carry(net_config))
+        self._initial = jax.jit(self.planning.initial, static_argnums=1)
+        self._update = jax.jit(self._update_fn)
+        self._fantasise = jax.jit(self._fantasise_fn)
+        self._moments = jax.jit(self._moments_fn)
+
+    # --- frame <-> network --------------------------------------------------------------
+    def group(self, space: DesignSpace) -> Group:
+        size = space.frame_dim
+        for g in self.family.groups:
+            if g.size == size and g.prior == self.prior:
+                return g
+        return next(g for g in self.family.groups if g.size == size)
+
+    def action_vector(self, space: DesignSpace, x: np.ndarray) -> np.ndarray:
+        padded = np.zeros(self.family.action_dim, np.float32)
+        padded[: space.frame_dim] = np.asarray(x, np.float32)
+        return padded
+
+    def standardise(self, space: DesignSpace, y: float) -> float:
+        g = self.group(space)
+        return (float(y) - g.outcome_mean) / g.outcome_std
+
+    # --- belief <-> hyper-state ---------------------------------------------------------
+    def _belief_arrays(self, hyper: HyperState, previous: Gaussian) -> dict:
+        """The belief dict of a hyper-state (traceable; ``nll`` is kept outside)."""
+        belief = {f"carry_{i}": c for i, c in enumerate(jax.tree.leaves(hyper.carry))}
+        belief.update(
+            mean=hyper.belief.mean,
+            log_std=hyper.belief.log_std,
+            previous_mean=previous.mean,
+            previous_log_std=previous.log_std,
+            t=hyper.features.t,
+            best=hyper.features.best,
+            best_found=hyper.features.best_found,
+            mask=hyper.features.mask,
+        )
+        return belief
+
+    def _hyper(self, belief: Belief) -> HyperState:
+        leaves = [jnp.asarray(belief[f"carry_{i}"]) for i in range(self._carry_tree.num_leaves)]
+        features = Features(
+            jnp.asarray(belief["t"], jnp.int32),
+            jnp.asarray(belief["best"], jnp.float32),
+            jnp.asarray(belief["best_found"], jnp.float32),
+            jnp.asarray(belief["mask"], jnp.float32),
+        )
+        carry = jax.tree.unflatten(self._carry_tree, leaves)
+        return HyperState(
+            carry, Gaussian(jnp.asarray(belief["mean"]), jnp.asarray(belief["log_std"])), features
+        )
+
+    def init_belief(self, space: DesignSpace, seed: int, reward: str = "best_found") -> Belief:
+        best_found = float(reward == "best_found" and "best_found" in self.family.reward_modes)
+        hyper = self._initial(self.params, self.group(space), best_found)
+        belief = jax.device_get(self._belief_arrays(hyper, hyper.belief))
+        mode = "best_found" if best_found else "cumulative"
+        return {**belief, "nll": np.zeros((0,), np.float32), "reward": np.array(mode)}
+
+    def _synced(self, space: DesignSpace, belief: Belief) -> Belief:
+        """Honour a ``reward`` key changed before the first observation (the harness and
+        the service set the campaign's reward mode after ``init_belief``)."""
+        wanted = str(belief.get("reward", "")) == "best_found"
+        wanted = wanted and "best_found" in self.family.reward_modes
+        if int(belief["t"]) == 0 and wanted != bool(belief["best_found"]):
+            return self.init_belief(space, 0, "best_found" if wanted else "cumulative")
+        return belief
+
+    # --- update -------------------------------------------------------------------------
+    def _update_fn(self, params, belief: dict, action_vec, outcome):
+        hyper = self._hyper(belief)
+        key = jax.random.fold_in(jax.random.key(0), hyper.features.t)
+        nll = -self.planning.predictive_log_prob(params, key, hyper, action_vec, outcome)
+        new = self.planning.absorb(params, hyper, action_vec, outcome)
+        return self._belief_arrays(new, hyper.belief), nll
+
+    def update(self, space: DesignSpace, belief: Belief, x: np.ndarray, y: float) -> Belief:
+        belief = self._synced(space, belief)
+        state = {k: v for k, v in belief.items() if k not in ("nll", "reward")}
+        outcome = self.outcome_in(space, y)
+        new, nll = jax.device_get(
+            self._update(self.params, state, self.action_vector(space, x), outcome)
+        )
+        recent = np.append(belief["nll"], np.float32(nll))[-self.ood["window"] :]
+        return {**new, "nll": recent.astype(np.float32), "reward": belief["reward"]}
+
+    def outcome_in(self, space: DesignSpace, y: float) -> np.float32:
+        return np.float32(self.standardise(space, y))
+
+    # --- propose ------------------------------------------------------------------------
+    def _fantasise_fn(self, params, hyper, action_vec, key):
+        """Absorb an outcome sampled from the agent's own predictive at ``action_vec``."""
+        latent_key, outcome_key = jax.random.split(key)
+        latent = hyper.belief.mean + jnp.exp(hyper.belief.log_std) * jax.random.normal(
+            latent_key, hyper.belief.mean.shape
+        )
+        dist = self.planning.outcome(params, latent, hyper, action_vec)
+        outcome = self.planning.sample_outcome(outcome_key, dist)
+        return self.planning.absorb(params, hyper, action_vec, outcome)
+
+    @functools.partial(jax.jit, static_argnums=(0, 1))
+    def _plan_box(self, config: SMCConfig, params, key, hyper):
+        out = run_smc(params, key, hyper, model=self.planning.model, config=config)
+        return self.planning.action_vector(out.root_actions[jnp.argmax(out.root_probs)])
+
+    @functools.partial(jax.jit, static_argnums=(0, 1))
+    def _plan_pool(self, config: SMCConfig, params, key, hyper):
+        out = run_smc(params, key, hyper, model=self.pool_model, config=config)
+        weight = jnp.zeros(params[1].shape[0]).at[out.root_actions].add(out.root_probs)
+        return jnp.argmax(jnp.where(params[2], weight, -1.0))
+
+    def propose(
+        self,
+        space: DesignSpace,
+        belief: Belief,
+        pending: np.ndarray,
+        count: int,
+        budget: PlanningBudget,
+        key: jax.Array,
+        excluded: np.ndarray | None = None,
+    ) -> Proposal:
+        config = smc_config(budget)
+        hyper = self._hyper(self._synced(space, belief))
+        fantasy_key, plan_key = jax.random.split(key)
+        pending = np.asarray(pending, np.float32).reshape(-1, space.frame_dim)
+        for x, k in zip(pending, jax.random.split(fantasy_key, max(len(pending), 1)), strict=False):
+            hyper = self._fantasise(
+                self.params, hyper, jnp.asarray(self.action_vector(space, x)), k
+            )
+        if space.is_pool:
+            return self._propose_pool(space, hyper, count, config, plan_key, excluded)
+        points = []
+        for k in jax.random.split(plan_key, count):
+            choose_key, fantasy = jax.random.split(k)
+            action = self._plan_box(config, self.params, choose_key, hyper)
+            points.append(self.frame_point(space, np.asarray(action)))
+            hyper = self._fantasise(
+                self.params, hyper, jnp.asarray(self.action_vector(space, points[-1])), fantasy
+            )
+        return Proposal(np.stack(points))
+
+    def frame_point(self, space: DesignSpace, action: np.ndarray) -> np.ndarray:
+        return space.project(action[: space.frame_dim])
+
+    def _propose_pool(self, space, hyper, count, config, key, excluded) -> Proposal:
+        free = np.ones(len(space.pool), bool) if excluded is None else ~np.asarray(excluded)
+        if free.sum() < count:
+            raise ValueError(f"only {int(free.sum())} unused candidates left, {count} requested")
+        pool = np.stack([self.action_vector(space, c) for c in space.pool])
+        chosen = []
+        for k in jax.random.split(key, count):
+            choose_key, fantasy = jax.random.split(k)
+            index = int(self._plan_pool(config, (self.params, pool, free), choose_key, hyper))
+            chosen.append(index)
+            free = free.copy()
+            free[index] = False
+            hyper = self._fantasise(self.params, hyper, jnp.asarray(pool[index]), fantasy)
+        index = np.asarray(chosen)
+        return Proposal(space.pool[index], index)
+
+    # --- summaries ----------------------------------------------------------------------
+    def _moments_fn(self, params, hyper, actions, key):
+        keys = jax.random.split(key, actions.shape[0])
+        return jax.vmap(self.planning.predictive_moments, (None, 0, None, 0))(
+            params, keys, hyper, actions
+        )
+
+    def summarize(self, space: DesignSpace, belief: Belief, query: np.ndarray) -> BeliefSummary:
+        hyper = self._hyper(belief)
+        query = np.asarray(query, np.float32).reshape(-1, space.frame_dim)
+        actions = (
+            np.stack([self.action_vector(space, q) for q in query])
+            if len(query)
+            else (np.zeros((0, self.family.action_dim), np.float32))
+        )
+        mean, std = self._moments(self.params, hyper, jnp.asarray(actions), jax.random.key(0))
+        group = self.group(space)
+        mean = np.asarray(mean) * group.outcome_std + group.outcome_mean
+        std = np.asarray(std) * group.outcome_std
+        current = Gaussian(belief["mean"], belief["log_std"])
+        previous = Gaussian(belief["previous_mean"], belief["previous_log_std"])
+        step = int(belief["t"])
+        return BeliefSummary(
+            step=step,
+            entropy=float(gaussian_entropy(current)),
+            consecutive_kl=float(gaussian_kl(current, previous)) if step else 0.0,
+            ood_score=self.ood_score(belief),
+            mean=mean.astype(float),
+            std=std.astype(float),
+        )
+
+    def ood_score(self, belief: Belief) -> float:
+        """Recent predictive surprise, standardised against in-prior campaigns at that step."""
+        recent = np.asarray(belief["nll"])
+        if recent.size == 0:
+            return 0.0
+        step = min(int(belief["t"]), len(self.ood["mean"])) - 1
+        return float((recent.mean() - self.ood["mean"][step]) / self.ood["std"][step])
+
+
+class VariBAsEDAgent(_Trained):
+    id = "varibased"
+    checkpoint = "varibased"
+    description = "meta-trained belief model (S5, Gaussian belief) + belief-SMC planner"
+    design_spaces = "1-4 continuous/integer parameters, or a pool of such candidates"
+
+    def unsupported_reason(self, space: DesignSpace) -> str | None:
+        if any(p.type == "categorical" for p in space.parameters):
+            return f"{self.id} takes continuous and integer parameters only"
+        if space.frame_dim > self.family.action_dim:
+            return f"{self.id} was trained for up to {self.family.action_dim} parameters"
+        return None
+
+
+class VariBAsEDBanditAgent(_Trained):
+    id = "varibased-bandit"
+    checkpoint = "varibased-bandit"
+    description = "meta-trained belief model + belief-SMC on Beta(1,1) Bernoulli bandits"
+    design_spaces = "one categorical parameter with 2-5 choices, binary outcome"
+
+    def unsupported_reason(self, space: DesignSpace) -> str | None:
+        if len(space.parameters) != 1 or space.parameters[0].type != "categorical":
+            return f"{self.id} needs exactly one categorical parameter (the arms)"
+        if space.is_pool:
+            return f"{self.id} pulls arms repeatedly; a candidate pool forbids re-measuring"
+        arms = [g.size for g in self.family.groups]
+        if space.frame_dim not in arms:
+            return f"{self.id} was trained for {min(arms)}-{max(arms)} arms"
+        return None
+
+    def outcome_in(self, space: DesignSpace, y: float) -> np.float32:
+        if y not in (0.0, 1.0):
+            raise ValueError(f"{self.id} needs binary outcomes (0 or 1 in the frame), got {y}")
+        return np.float32(y)
+
+    def frame_point(self, space: DesignSpace, action: np.ndarray) -> np.ndarray:
+        return np.eye(space.frame_dim)[int(np.argmax(action[: space.frame_dim]))]
+
+    def init_belief(self, space: DesignSpace, seed: int, reward: str = "cumulative") -> Belief:
+        return super().init_belief(space, seed, reward)

@@ -1,0 +1,175 @@
+"""Acting from hyper-states: belief-SMC planning (or the bare policy prior) and held-out
+regret. Shared by training, evaluation and the hosted agents."""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from agents.planning.smc import SMCConfig, run_smc
+from agents.training.belief_model import BeliefPlanning, HyperState
+from agents.training.tasks import Group, TaskFamily, reward_for, standardise
+
+
+class Decision(NamedTuple):
+    action: jax.Array  # [N, A] chosen action in the network frame
+    atoms: jax.Array  # [N, K, A] root atoms of qhat*
+    probs: jax.Array  # [N, K] qhat* over the atoms
+    value: jax.Array  # [N] planner value estimate (the value-target ingredient)
+
+
+def act(
+    planning: BeliefPlanning,
+    smc: SMCConfig,
+    params,
+    key: jax.Array,
+    hyper: HyperState,
+    *,
+    search: bool = True,
+    greedy: bool = False,
+) -> Decision:
+    """Decide for a batch [N] of hyper-states. ``search=False`` samples the policy prior
+    (K atoms, uniform weights); ``greedy`` takes the most probable atom, else a sample."""
+    n = hyper.features.t.shape[0]
+    plan_key, pick_key = jax.random.split(key)
+    keys = jax.random.split(plan_key, n)
+    if search:
+        plan = functools.partial(run_smc, model=planning.model, config=smc)
+        out = jax.vmap(plan, (None, 0, 0))(params, keys, hyper)
+        atoms, probs, value = out.root_actions, out.root_probs, out.value_target
+    else:
+        sample = jax.vmap(planning.model.sample_actions, (None, 0, 0, None))
+        atoms = sample(params, keys, hyper, smc.num_particles)
+        probs = jnp.full(atoms.shape[:2], 1.0 / smc.num_particles)
+        value = jax.vmap(planning.model.value, (None, 0))(params, hyper)
+    if greedy:
+        pick = jnp.argmax(probs, axis=-1)
+    else:
+        pick = jax.random.categorical(pick_key, jnp.log(probs + 1e-30))
+    chosen = jnp.take_along_axis(atoms, pick.reshape((n,) + (1,) * (atoms.ndim - 1)), 1)[:, 0]
+    to_vec = jax.vmap(planning.action_vector)
+    return Decision(to_vec(chosen), jax.vmap(to_vec)(atoms), probs, value)
+
+
+class Regret(NamedTuple):
+    """Per campaign [C] (groups x modes x tasks, in ``campaign_cells`` order)."""
+
+    simple: jax.Array  # [C, T] best value - best noise-free value found so far (raw units)
+    cumulative: jax.Array  # [C, T] running sum of instant regrets (raw units)
+    reward: jax.Array  # [C] return in the agent's reward units
+
+
+def campaign_cells(family: TaskFamily, modes: tuple[str, ...]) -> list[tuple[Group, str]]:
+    return [(group, mode) for group in family.groups for mode in modes]
+
+
+def _campaigns(planning, family, params, modes, task_keys, key, policy):
+    """Run one ``horizon``-step campaign per (group, mode, task key) in one scan, acting with
+    ``policy(key, hyper) -> action_vec [C, A]``; returns per-step raw values, standardised
+    outcomes, the hyper-states acted on, and the best values."""
+    cells = campaign_cells(family, modes)
+    n = task_keys.shape[0]
+    tasks, hypers, best_values = [], [], []
+    for group, mode in cells:
+        group_tasks = jax.vmap(group.env.sample_task)(task_keys)
+        tasks.append(group_tasks)
+        best_values.append(jax.vmap(group.best_outcome)(group_tasks))
+        best_found = float(mode == "best_found")
+        hypers.append(
+            jax.vmap(lambda _, g=group, b=best_found: planning.initial(params, g, b))(jnp.arange(n))
+        )
+    hyper = jax.tree.map(lambda *x: jnp.concatenate(x), *hypers)
+    env_states = [
+        jax.vmap(group.env.reset)(jax.random.split(key, n), t)[0]
+        for (group, _), t in zip(cells, tasks, strict=True)
+    ]
+
+    def one_step(carry, step_key):
+        hyper, env_states = carry
+        act_key, env_key = jax.random.split(step_key)
+        action = policy(act_key, hyper)
+        outcomes, values, new_states = [], [], []
+        for c, (group, _) in enumerate(cells):
+            mine = action[c * n : (c + 1) * n]
+            state, timestep = jax.vmap(group.env.step)(
+                jax.random.split(jax.random.fold_in(env_key, c), n),
+                env_states[c],
+                jax.vmap(group.env_action)(mine),
+                tasks[c],
+            )
+            new_states.append(state)
+            outcomes.append(standardise(group, timestep.observation[:, 0]))
+            values.append(jax.vmap(group.mean_outcome)(tasks[c], mine))
+        outcome = jnp.concatenate(outcomes)
+        absorbed = jax.vmap(planning.absorb, (None, 0, 0, 0))(params, hyper, action, outcome)
+        return (absorbed, new_states), (jnp.concatenate(values), outcome, action, hyper)
+
+    steps = jax.random.split(key, family.horizon)
+    _, (values, outcomes, actions, acted_on) = jax.lax.scan(one_step, (hyper, env_states), steps)
+    return values.T, outcomes.T, actions, acted_on, jnp.concatenate(best_values)
+
+
+@functools.partial(jax.jit, static_argnames=("planning", "smc", "modes", "search", "greedy"))
+def held_out_regret(
+    planning: BeliefPlanning,
+    smc: SMCConfig,
+    params,
+    task_keys: jax.Array,
+    key: jax.Array,
+    *,
+    modes: tuple[str, ...],
+    search: bool = True,
+    greedy: bool = True,
+) -> Regret:
+    """One campaign per task key [n] for every group and reward mode, acting as the hosted
+    agent does (belief-SMC, the most probable root atom when ``greedy``)."""
+
+    def policy(act_key, hyper):
+        return act(planning, smc, params, act_key, hyper, search=search, greedy=greedy).action
+
+    family = planning.family
+    values, outcomes, _, acted_on, best = _campaigns(
+        planning, family, params, modes, task_keys, key, policy
+    )
+    rewards = jax.vmap(jax.vmap(reward_for))(acted_on.features, outcomes.T)
+    simple = best[:, None] - jax.lax.cummax(values, axis=1)
+    cumulative = jnp.cumsum(best[:, None] - values, axis=1)
+    return Regret(simple, cumulative, rewards.sum(axis=0))
+
+
+OOD_WINDOW = 5  # recent observations the OOD score averages over
+
+
+@functools.partial(jax.jit, static_argnames=("planning", "smc"))
+def surprise(planning: BeliefPlanning, smc: SMCConfig, params, task_keys, key) -> jax.Array:
+    """Negative predictive log-likelihood [C, T] of each outcome under the belief held just
+    before it, along campaigns (cumulative mode, every group) that act with the policy
+    prior (cheap, no search)."""
+
+    def policy(act_key, hyper):
+        return act(planning, smc, params, act_key, hyper, search=False).action
+
+    _, outcomes, actions, acted_on, _ = _campaigns(
+        planning, planning.family, params, ("cumulative",), task_keys, key, policy
+    )
+
+    def step_nll(step_key, hyper, action, outcome):
+        keys = jax.random.split(step_key, outcome.shape[0])
+        log_prob = jax.vmap(planning.predictive_log_prob, (None, 0, 0, 0, 0))
+        return -log_prob(params, keys, hyper, action, outcome)
+
+    keys = jax.random.split(key, outcomes.shape[1])
+    return jax.vmap(step_nll)(keys, acted_on, actions, outcomes.T).T
+
+
+def windowed_mean(nll: jax.Array, window: int = OOD_WINDOW) -> jax.Array:
+    """Mean of the last ``window`` values at every step [..., T] (fewer at the start)."""
+    total = jnp.cumsum(nll, axis=-1)
+    shifted = jnp.concatenate(
+        [jnp.zeros(nll.shape[:-1] + (window,)), total[..., :-window]], axis=-1
+    )
+    count = jnp.minimum(jnp.arange(1, nll.shape[-1] + 1), window)
+    return (total - shifted) / count

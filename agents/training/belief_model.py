@@ -1,0 +1,172 @@
+"""The learned belief-augmented MDP the planner searches: hyper-states ``(s, phi)``.
+
+A particle of the planner is a ``HyperState``: the sequence-model carry, the Gaussian belief
+``b_q(M | phi)`` it implies, and the task-independent features (step, best so far, mode,
+mask). One imagined step (ALGORITHMS.md section 5) samples a task latent ``M ~ b_q``, takes
+the reward from the outcome decoder's *mean* (expected improvement in ``best_found`` mode),
+imagines an outcome from the decoder's predictive, and advances the belief with the
+sequence model, exactly as a real observation does (``absorb``).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from jax.scipy.stats import norm
+
+from agents.networks.heads import (
+    Gaussian,
+    box_log_prob,
+    box_sample,
+    gaussian_log_prob,
+    gaussian_sample,
+    masked_logits,
+)
+from agents.networks.model import BeliefAgentNet, initial_carry
+from agents.networks.sequence import Carry
+from agents.planning.model import Model, network_model
+from agents.training.tasks import (
+    Features,
+    Group,
+    TaskFamily,
+    advance,
+    feature_vector,
+    initial_features,
+)
+
+
+class HyperState(NamedTuple):
+    carry: Carry
+    belief: Gaussian  # b_q(M | phi_t): what the next action is chosen under
+    features: Features
+
+
+def expected_improvement(dist: Gaussian, best: jax.Array) -> jax.Array:
+    """E[max(0, y - best)] for y ~ N(mean, std^2)."""
+    std = jnp.exp(dist.log_std)
+    z = (dist.mean - best) / std
+    return (dist.mean - best) * norm.cdf(z) + std * norm.pdf(z)
+
+
+class BeliefPlanning:
+    """Network + family bundle: the planner ``Model`` and the functions acting needs.
+
+    Build one per (network, family) and reuse it: the planner treats ``model`` as a static
+    jit argument hashed by identity.
+    """
+
+    def __init__(self, net: BeliefAgentNet, family: TaskFamily):
+        self.net, self.family = net, family
+        self.model: Model = network_model(
+            self._sample_actions, self._log_prior, self._value, self._imagine, discount=1.0
+        )
+
+    # --- frame conversions ------------------------------------------------------------
+    def action_vector(self, action: jax.Array) -> jax.Array:
+        """Planner action (box point [A] or arm index) -> the network's action frame [A]."""
+        if self.family.action_kind == "box":
+            return action
+        return jax.nn.one_hot(action, self.family.action_dim)
+
+    def features(self, state: HyperState) -> jax.Array:
+        return feature_vector(state.features, self.family.horizon)
+
+    # --- hyper-state transitions ------------------------------------------------------
+    def initial(self, params, group: Group, best_found: jax.Array) -> HyperState:
+        """The hyper-state of a fresh task: the initial carry reads an empty first input."""
+        features = initial_features(group, self.family, best_found)
+        return self._encode(params, initial_carry(self.net.config), features, None, 0.0, True)
+
+    def absorb(self, params, state: HyperState, action_vec, outcome) -> HyperState:
+        """One observed (standardised) outcome of the frame action ``action_vec``."""
+        features = advance(state.features, outcome)
+        return self._encode(params, state.carry, features, action_vec, outcome, False)
+
+    def _encode(self, params, carry, features, action_vec, outcome, reset) -> HyperState:
+        if action_vec is None:
+            action_vec = jnp.zeros((self.family.action_dim,), jnp.float32)
+        carry, belief = self.net.apply(
+            params,
+            carry,
+            action_vec,
+            jnp.asarray(outcome, jnp.float32),
+            feature_vector(features, self.family.horizon),
+            jnp.asarray(reset),
+            method="encode_step",
+        )
+        return HyperState(carry, belief, features)
+
+    # --- predictive --------------------------------------------------------------------
+    def outcome(self, params, latent, state: HyperState, action_vec) -> Gaussian:
+        return self.net.apply(params, latent, self.features(state), action_vec, method="outcome")
+
+    def expected_reward(self, dist: Gaussian, features: Features) -> jax.Array:
+        if self.family.outcome_kind == "bernoulli":
+            return jax.nn.sigmoid(dist.mean)
+        improvement = expected_improvement(dist, features.best)
+        return jnp.where(features.best_found > 0, improvement, dist.mean)
+
+    def sample_outcome(self, key, dist: Gaussian) -> jax.Array:
+        if self.family.outcome_kind == "bernoulli":
+            return jax.random.bernoulli(key, jax.nn.sigmoid(dist.mean)).astype(jnp.float32)
+        return dist.mean + jnp.exp(dist.log_std) * jax.random.normal(key)
+
+    # --- planner callbacks ---------------------------------------------------------------
+    def policy(self, params, state: HyperState):
+        return self.net.apply(params, state.belief.mean, self.features(state), method="policy")
+
+    def _sample_actions(self, params, key, state: HyperState, num: int):
+        dist = self.policy(params, state)
+        mask = state.features.mask
+        if self.family.action_kind == "box":
+            batch = Gaussian(*(jnp.broadcast_to(p, (num,) + p.shape) for p in dist))
+            return box_sample(key, batch) * mask
+        return jax.random.categorical(key, masked_logits(dist, mask), shape=(num,))
+
+    def _log_prior(self, params, state: HyperState, action):
+        dist = self.policy(params, state)
+        mask = state.features.mask
+        if self.family.action_kind == "box":
+            return box_log_prob(dist, action, mask)
+        return jax.nn.log_softmax(masked_logits(dist, mask))[action]
+
+    def _value(self, params, state: HyperState):
+        return self.net.apply(params, state.belief.mean, self.features(state), method="value")
+
+    def _imagine(self, params, key, state: HyperState, action):
+        latent_key, outcome_key = jax.random.split(key)
+        action_vec = self.action_vector(action)
+        latent = gaussian_sample(latent_key, state.belief)
+        dist = self.outcome(params, latent, state, action_vec)
+        reward = self.expected_reward(dist, state.features)
+        next_state = self.absorb(params, state, action_vec, self.sample_outcome(outcome_key, dist))
+        return next_state, reward, next_state.features.t >= self.family.horizon
+
+    # --- predictive over the belief (Monte Carlo over M ~ b_q) ----------------------------
+    def _outcome_samples(self, params, key, state: HyperState, action_vec, samples: int):
+        latents = gaussian_sample(
+            key, Gaussian(*(jnp.broadcast_to(x, (samples,) + x.shape) for x in state.belief))
+        )
+        return jax.vmap(self.outcome, (None, 0, None, None))(params, latents, state, action_vec)
+
+    def predictive_log_prob(self, params, key, state: HyperState, action_vec, outcome, samples=16):
+        """log p(y | a, phi) of a standardised outcome under the belief mixture."""
+        dists = self._outcome_samples(params, key, state, action_vec, samples)
+        if self.family.outcome_kind == "bernoulli":
+            log_probs = -optax.sigmoid_binary_cross_entropy(dists.mean, outcome)
+        else:
+            log_probs = gaussian_log_prob(dists, outcome)
+        return jax.nn.logsumexp(log_probs) - jnp.log(samples)
+
+    def predictive_moments(self, params, key, state: HyperState, action_vec, samples=16):
+        """Mean and std of the standardised outcome under the belief mixture."""
+        dists = self._outcome_samples(params, key, state, action_vec, samples)
+        if self.family.outcome_kind == "bernoulli":
+            p = jnp.mean(jax.nn.sigmoid(dists.mean))
+            return p, jnp.sqrt(p * (1.0 - p))
+        mean = jnp.mean(dists.mean)
+        second = jnp.mean(dists.mean**2 + jnp.exp(2.0 * dists.log_std))
+        return mean, jnp.sqrt(jnp.maximum(second - mean**2, 1e-12))

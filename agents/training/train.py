@@ -1,0 +1,234 @@
+"""``train``: run VariBAsED for one shipped agent and write its checkpoint and model card.
+
+Typer-compatible (every parameter has a default and a plain type), so the CLI can wire it
+as ``app.command("train")(train)`` or call it with parsed options:
+
+    train(agent="varibased-bandit", steps=200_000, seed=0, minutes=30.0)
+
+Files written (``out_dir`` defaults to ``agents/checkpoints/``):
+``<agent>.msgpack`` (network config + parameters, flax msgpack, ~1 MB) and ``<agent>.json``
+(the model card: command, seed, prior, hyperparameters, wall time, metrics, date, and the
+outcome statistics the hosted agent needs). A resumable training state (parameters,
+optimiser, buffer, streams) goes to ``<work_dir>/<agent>.state`` after every evaluation;
+``resume=True`` continues from it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import json
+import sys
+import time
+from pathlib import Path
+
+import flax.serialization
+import jax
+import numpy as np
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+from agents.networks.model import NetworkConfig, params_to_bytes
+from agents.training.acting import (
+    OOD_WINDOW,
+    campaign_cells,
+    held_out_regret,
+    surprise,
+    windowed_mean,
+)
+from agents.training.tasks import TaskFamily, bandit_family, continuous_family
+from agents.training.varibased import TrainState, VariBAsED, VariBAsEDConfig
+
+CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
+WORK_DIR = Path(".basil") / "train"
+HELD_OUT_SEED = 1_000_003  # task keys for held-out regret; training keys derive from `seed`
+
+
+# The shipped agents are trained on a shared 2-core CPU, where compiling the training step
+# dominates a 30-minute budget: a narrower network than source App. 4.C.4 (2 S5 layers,
+# 64-32 MLPs instead of 4 layers and 128-64-32); ``NetworkConfig`` defaults are the source's.
+CPU_NETWORK = dict(
+    features=32, state_size=16, num_layers=2, embed_widths=(64, 32), head_widths=(64, 32)
+)
+
+
+def preset(agent: str, particles: int, depth: int) -> tuple[TaskFamily, VariBAsEDConfig, dict]:
+    """The task family, training settings and network overrides of a shipped agent."""
+    if agent == "varibased-bandit":
+        config = VariBAsEDConfig(
+            envs_per_group=4,
+            unroll=50,
+            updates_per_iteration=8,
+            batch_windows=32,
+            buffer_age=8,
+            particles=particles,
+            depth=depth,
+        )
+        return bandit_family(), config, CPU_NETWORK
+    if agent == "varibased":
+        config = VariBAsEDConfig(
+            envs_per_group=2,
+            unroll=20,
+            updates_per_iteration=8,
+            batch_windows=32,
+            buffer_age=16,
+            particles=particles,
+            depth=depth,
+        )
+        return continuous_family(), config, CPU_NETWORK
+    raise ValueError(f"no training preset for agent {agent!r}; known: varibased, varibased-bandit")
+
+
+def evaluate(alg: VariBAsED, params, tasks: int, seed: int = HELD_OUT_SEED) -> dict:
+    """Held-out regret per group and reward mode: mean final simple and cumulative regret,
+    in the raw units of the prior, acting as the hosted agent does (greedy root atom)."""
+    modes = alg.family.reward_modes
+    task_keys = jax.random.split(jax.random.key(seed), tasks)
+    regret = held_out_regret(
+        alg.planning, alg.config.smc(), params, task_keys, jax.random.key(seed + 1), modes=modes
+    )
+    simple = np.asarray(regret.simple[:, -1]).reshape(-1, tasks).mean(axis=1)
+    cumulative = np.asarray(regret.cumulative[:, -1]).reshape(-1, tasks).mean(axis=1)
+    cells = campaign_cells(alg.family, modes)
+    return {
+        f"{group.prior}-{group.size}-{mode}": {
+            "simple_regret": round(float(s), 5),
+            "cumulative_regret": round(float(c), 5),
+        }
+        for (group, mode), s, c in zip(cells, simple, cumulative, strict=True)
+    }
+
+
+def _mean_regret(results: dict) -> float:
+    return float(np.mean([r["cumulative_regret"] for r in results.values()]))
+
+
+def save_state(path: Path, state: TrainState) -> None:
+    """The whole training state as msgpack (typed PRNG keys stored as raw key data)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    plain = state._replace(key=jax.random.key_data(state.key))
+    path.write_bytes(flax.serialization.to_bytes(plain))
+
+
+def load_state(path: Path, template: TrainState) -> TrainState:
+    plain = template._replace(key=jax.random.key_data(template.key))
+    restored = flax.serialization.from_bytes(plain, path.read_bytes())
+    return restored._replace(key=jax.random.wrap_key_data(restored.key))
+
+
+def train(
+    agent: str = "varibased-bandit",
+    steps: int = 100_000,
+    seed: int = 0,
+    minutes: float = 30.0,
+    particles: int = 16,
+    depth: int = 2,
+    eval_every: int = 20,
+    eval_tasks: int = 32,
+    out_dir: Path = CHECKPOINTS,
+    work_dir: Path = WORK_DIR,
+    resume: bool = False,
+) -> Path:
+    """Train ``agent`` for ``steps`` env steps (or ``minutes`` of wall time, whichever comes
+    first); returns the checkpoint path. Held-out regret every ``eval_every`` iterations."""
+    console = Console(stderr=True)
+    # Compiling the training step dominates short runs on a CPU: keep compiled executables.
+    jax.config.update("jax_compilation_cache_dir", str(Path(work_dir) / "jax-cache"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    family, config, network = preset(agent, particles, depth)
+    net_config = NetworkConfig(family.action_kind, family.action_dim, family.state_dim, **network)
+    alg = VariBAsED(net_config, family, config)
+    state = alg.init(jax.random.key(seed))
+    state_path = Path(work_dir) / f"{agent}.state"
+    if resume and state_path.exists():
+        state = load_state(state_path, state)
+        console.print(f"resumed from {state_path} at iteration {int(state.iteration)}")
+    steps_per_iteration = alg.num_envs * config.unroll
+    iterations = max(1, steps // steps_per_iteration)
+    start, history, held_out = time.time(), [], {}
+    columns = (
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        TextColumn("{task.completed:.0f}"),
+        TextColumn("steps/s {task.fields[rate]:.0f}"),
+        TextColumn("{task.fields[losses]}"),
+        TextColumn("regret {task.fields[regret]}"),
+        TimeElapsedColumn(),
+    )
+    first = int(state.iteration)
+    with Progress(*columns, console=console) as progress:
+        bar = progress.add_task(
+            agent, total=iterations * steps_per_iteration, rate=0.0, losses="", regret="-"
+        )
+        for iteration in range(first, iterations):
+            tick = time.time()
+            state, metrics = alg.iterate(state)
+            metrics = jax.device_get(metrics)
+            record = {k: round(float(v), 5) for k, v in metrics._asdict().items()}
+            record.update(
+                iteration=iteration + 1,
+                env_steps=(iteration + 1) * steps_per_iteration,
+                wall_s=time.time() - start,
+            )
+            history.append(record)
+            if (iteration + 1) % eval_every == 0 or iteration + 1 == iterations:
+                save_state(state_path, state)
+                held_out = evaluate(alg, state.params, eval_tasks)
+                record["held_out_cumulative_regret"] = _mean_regret(held_out)
+            losses = " ".join(
+                f"{k[:6]} {record[k]:.3g}"
+                for k in ("value_loss", "policy_loss", "log_likelihood", "kl")
+            )
+            regret = record.get("held_out_cumulative_regret")
+            progress.update(
+                bar,
+                completed=record["env_steps"],
+                rate=steps_per_iteration / max(time.time() - tick, 1e-9),
+                losses=losses,
+                **({"regret": f"{regret:.3f}"} if regret is not None else {}),
+            )
+            if time.time() - start > 60.0 * minutes:
+                console.print(f"stopping at the {minutes} min wall-time limit")
+                break
+    save_state(state_path, state)
+    wall = time.time() - start
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    checkpoint = out_dir / f"{agent}.msgpack"
+    checkpoint.write_bytes(params_to_bytes(net_config, state.params))
+    if not held_out:
+        held_out = evaluate(alg, state.params, eval_tasks)
+    card = {
+        "agent": agent,
+        "command": " ".join(sys.argv),
+        "seed": seed,
+        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "prior": family.to_json(),
+        "network": net_config.to_json(),
+        "hyperparameters": dataclasses.asdict(config),
+        "planner_default": {"particles": 64, "depth": 4},
+        "wall_time_s": round(wall, 1),
+        "env_steps": history[-1]["env_steps"] if history else 0,
+        "iterations": int(state.iteration),
+        "device": jax.devices()[0].device_kind,
+        "final_losses": history[-1] if history else {},
+        "held_out": {"seed": HELD_OUT_SEED, "tasks_per_cell": eval_tasks, "regret": held_out},
+        "learning_curve": history[:: max(1, len(history) // 50)],
+        "ood_statistics": ood_statistics(alg, state.params),
+    }
+    (out_dir / f"{agent}.json").write_text(json.dumps(card, indent=2) + "\n")
+    console.print(f"wrote {checkpoint} ({checkpoint.stat().st_size / 1e6:.2f} MB), {wall:.0f} s")
+    return checkpoint
+
+
+def ood_statistics(alg: VariBAsED, params, tasks: int = 64, seed: int = HELD_OUT_SEED) -> dict:
+    """In-prior mean and std, per step, of the windowed predictive NLL (the OOD score's
+    reference: the hosted agent standardises a campaign's value against these)."""
+    task_keys = jax.random.split(jax.random.key(seed + 7919), tasks)
+    nll = surprise(alg.planning, alg.config.smc(), params, task_keys, jax.random.key(seed))
+    scores = np.asarray(windowed_mean(nll))
+    return {
+        "window": OOD_WINDOW,
+        "mean": [round(float(v), 5) for v in np.mean(scores, axis=0)],
+        "std": [round(float(v), 5) for v in np.maximum(np.std(scores, axis=0), 1e-3)],
+    }

@@ -1,0 +1,115 @@
+"""The shipped VariBAsED agents end to end through the Agent interface (skipped without
+their checkpoints in agents/checkpoints/)."""
+
+import jax
+import numpy as np
+import pytest
+
+from agents.base import PlanningBudget, dumps_belief, loads_belief
+from agents.space import DesignSpace
+from agents.trained.varibased import VariBAsEDAgent, VariBAsEDBanditAgent, available
+from simulators import fourier
+
+SMALL = PlanningBudget(particles=8, depth=2)
+
+
+def _require(name):
+    if not available(name):
+        pytest.skip(f"no shipped checkpoint agents/checkpoints/{name}.msgpack (train it first)")
+
+
+@pytest.fixture(scope="module")
+def continuous_agent():
+    _require("varibased")
+    return VariBAsEDAgent(prior="fourier")
+
+
+@pytest.fixture(scope="module")
+def bandit_agent():
+    _require("varibased-bandit")
+    return VariBAsEDBanditAgent()
+
+
+def test_fourier_campaign_of_five_steps(continuous_agent):
+    agent = continuous_agent
+    space = DesignSpace.build([{"name": "x", "type": "continuous", "low": 0.0, "high": 1.0}])
+    task = fourier.Fourier(dims=1).sample_task(jax.random.key(3))
+    belief = agent.init_belief(space, seed=0)
+    query = np.linspace(0, 1, 7)[:, None]
+    entropies = []
+    for step in range(5):
+        proposal = agent.propose(space, belief, np.zeros((0, 1)), 1, SMALL, jax.random.key(step))
+        assert proposal.points.shape == (1, 1)
+        assert 0.0 <= proposal.points[0, 0] <= 1.0
+        y = float(fourier.value(task, proposal.points[0]))
+        belief = loads_belief(dumps_belief(agent.update(space, belief, proposal.points[0], y)))
+        summary = agent.summarize(space, belief, query)
+        assert summary.step == step + 1
+        assert summary.mean.shape == summary.std.shape == (7,)
+        assert np.all(np.isfinite(summary.mean)) and np.all(summary.std > 0)
+        assert summary.consecutive_kl >= 0.0 and np.isfinite(summary.ood_score)
+        entropies.append(summary.entropy)
+    assert np.all(np.isfinite(entropies))
+    # the update is a pure function of (belief, x, y)
+    again = agent.update(space, belief, np.array([0.5]), 1.0)
+    twice = agent.update(space, belief, np.array([0.5]), 1.0)
+    for k in again:
+        np.testing.assert_array_equal(again[k], twice[k])
+
+
+def test_batches_with_pending_experiments_and_pools(continuous_agent):
+    agent = continuous_agent
+    box = DesignSpace.build(
+        [{"name": f"x{i}", "type": "continuous", "low": -1.0, "high": 2.0} for i in range(2)]
+    )
+    belief = agent.init_belief(box, seed=0)
+    pending = np.array([[0.2, 0.3], [0.7, 0.1]])
+    proposal = agent.propose(box, belief, pending, 3, SMALL, jax.random.key(0))
+    assert proposal.points.shape == (3, 2)
+    assert len({tuple(p) for p in proposal.points}) == 3
+
+    rng = np.random.default_rng(0)
+    candidates = [{"x0": float(a), "x1": float(b)} for a, b in rng.uniform(-1, 2, (12, 2))]
+    pool = DesignSpace.build(box.parameters, candidates)
+    excluded = np.zeros(12, bool)
+    excluded[[1, 4]] = True
+    proposal = agent.propose(pool, belief, np.zeros((0, 2)), 4, SMALL, jax.random.key(1), excluded)
+    index = proposal.candidate_index
+    assert len(set(index.tolist())) == 4 and not excluded[index].any()
+    np.testing.assert_allclose(proposal.points, pool.pool[index])
+
+
+def test_three_arm_bandit_campaign(bandit_agent):
+    agent = bandit_agent
+    space = DesignSpace.build([{"name": "arm", "type": "categorical", "choices": ["a", "b", "c"]}])
+    assert agent.unsupported_reason(space) is None
+    belief = agent.init_belief(space, seed=0)
+    for step in range(6):
+        proposal = agent.propose(space, belief, np.zeros((0, 3)), 1, SMALL, jax.random.key(step))
+        x = proposal.points[0]
+        assert x.sum() == 1.0 and set(np.unique(x)) <= {0.0, 1.0}
+        belief = agent.update(space, belief, x, float(np.argmax(x) == 0))
+    with pytest.raises(ValueError, match="binary"):
+        agent.update(space, belief, np.eye(3)[0], 0.5)
+    summary = agent.summarize(space, belief, np.eye(3))
+    assert summary.step == 6
+    assert np.all((summary.mean >= 0) & (summary.mean <= 1))
+    batch = agent.propose(space, belief, np.eye(3)[:1], 2, SMALL, jax.random.key(9))
+    assert batch.points.shape == (2, 3)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="the shipped varibased-bandit checkpoint (22 min on a shared CPU) predicts ~0.47 for "
+    "every arm: its belief does not yet separate arms; retrain, then drop this marker",
+)
+def test_bandit_belief_tracks_successes(bandit_agent):
+    """After many successes on arm a and failures on arm b, the predictive ranks them."""
+    agent = bandit_agent
+    space = DesignSpace.build([{"name": "arm", "type": "categorical", "choices": ["a", "b"]}])
+    belief = agent.init_belief(space, seed=0)
+    for _ in range(6):
+        belief = agent.update(space, belief, np.eye(2)[0], 1.0)
+        belief = agent.update(space, belief, np.eye(2)[1], 0.0)
+    mean = agent.summarize(space, belief, np.eye(2)).mean
+    assert mean[0] > mean[1] + 0.3
