@@ -11,6 +11,7 @@ from agents.baselines.bandits import BayesUCBBandit, ThompsonBandit, UCB1Bandit
 from agents.baselines.bayes_optimal import BayesOptimalBanditAgent
 from agents.baselines.gp_agents import GPExpectedImprovement, GPThompson, GPUpperConfidenceBound
 from agents.baselines.random import RandomAgent
+from agents.trained.rl2 import RL2Agent
 from agents.trained.varibased import VariBAsEDAgent, VariBAsEDBanditAgent
 from agents.trained.varibased import available as checkpoint_shipped
 
@@ -28,6 +29,8 @@ _FACTORIES: dict[str, Callable[[], Agent]] = {
 _FACTORIES.update(
     {a.id: a for a in (VariBAsEDAgent, VariBAsEDBanditAgent) if checkpoint_shipped(a.checkpoint)}
 )
+if checkpoint_shipped("rl2"):
+    _FACTORIES["rl2"] = RL2Agent
 
 
 def register(agent_id: str, factory: Callable[[], Agent]) -> None:

@@ -1,0 +1,418 @@
+"""The hosted ``rl2`` agent: a recurrent-PPO policy with a post-hoc Laplace belief.
+
+- ``init_belief`` is the initial carry after the empty first input; ``update`` is one
+  sequence-model step (``BeliefPlanning.absorb``, the same hyper-state VariBAsED keeps) plus
+  one Laplace precision update (``agents.belief.laplace``, Markov "sum Sigma" by default).
+- ``propose`` samples the tanh-Gaussian policy, projected onto the design space. Pending
+  experiments and earlier items of a batch are fantasised first with the outcome decoder's
+  predictive mean (a "believer" fill). Over a finite pool, the unused candidates are drawn
+  in proportion to the policy density of their pre-tanh preimage (the density of the
+  squashed box itself diverges on the faces, where min-max scaled pools put candidates).
+- ``summarize``: entropy and consecutive KL of the Laplace belief ``N(z_t, Lambda_t^-1)``
+  over the 32-d belief features ``z_t`` the policy reads; predictive mean/std at query points
+  from the outcome decoder (trained beside PPO with the VRNN ELBO, averaged over 16 latent
+  samples of the VRNN belief); OOD score = mean predictive NLL of the recent outcomes,
+  standardised against in-prior campaigns at the same step (statistics in the model card).
+
+Outcomes enter the network standardised with the training statistics of the group (prior, D)
+the agent is told to assume (``prior``), as for ``varibased``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Literal, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.flatten_util import ravel_pytree
+
+from agents.base import Agent, Belief, BeliefSummary, PlanningBudget, Proposal
+from agents.belief import laplace
+from agents.networks.heads import (
+    Gaussian,
+    box_sample,
+    gaussian_entropy,
+    gaussian_kl,
+    gaussian_log_prob,
+)
+from agents.networks.model import BeliefAgentNet, initial_carry
+from agents.space import DesignSpace
+from agents.training.belief_model import BeliefPlanning, HyperState
+from agents.training.rl2 import CHECKPOINT_DIR, Campaigns, load_checkpoint, rollout
+from agents.training.tasks import Features, Group, TaskFamily, feature_vector
+
+CHECKPOINT = CHECKPOINT_DIR / "rl2.msgpack"
+_EDGE = 1e-3  # pool candidates on the box faces are scored just inside them
+OOD_WINDOW = 5  # observations the OOD score averages over
+
+
+class _CarryCodec:
+    """The sequence-model carry <-> one real vector phi (S5 carries are complex)."""
+
+    def __init__(self, template):
+        flat, self._unravel = ravel_pytree(template)
+        self._complex = jnp.iscomplexobj(flat)
+        self._size = flat.shape[0]
+
+    def to_phi(self, carry) -> jax.Array:
+        flat = ravel_pytree(carry)[0]
+        return jnp.concatenate([flat.real, flat.imag]) if self._complex else flat
+
+    def from_phi(self, phi: jax.Array):
+        if self._complex:
+            phi = jax.lax.complex(phi[: self._size], phi[self._size :])
+        return self._unravel(phi)
+
+
+class RL2Agent(Agent):
+    id = "rl2"
+    description = "RL² baseline: S5 policy trained with recurrent PPO, post-hoc Laplace belief"
+    design_spaces = "1-4 continuous/integer parameters, or a pool of such candidates"
+
+    def __init__(
+        self,
+        checkpoint: Path = CHECKPOINT,
+        prior: str | None = None,
+        laplace_variant: laplace.Variant = "markov",
+        laplace_window: int = 1,
+        prior_precision: float = 1.0,
+    ):
+        loaded = load_checkpoint(Path(checkpoint))
+        self.card = json.loads(Path(checkpoint).with_suffix(".json").read_text())
+        self.config, self.family, self.params = loaded
+        self.net = BeliefAgentNet(loaded.config.network(self.family))
+        self.planning = BeliefPlanning(self.net, self.family)
+        self.prior = prior or self.family.groups[0].prior
+        self.ood = self.card.get("ood_statistics")  # None until ``calibrate`` has run
+        self.version = self.card["date"]
+        self.variant, self.window, self.prior_precision = (
+            laplace_variant,
+            laplace_window,
+            prior_precision,
+        )
+        self.ood_window = self.ood["window"] if self.ood else OOD_WINDOW
+        template = initial_carry(self.net.config)
+        self._codec = _CarryCodec(template)
+        self._carry_structure = jax.tree.structure(template)
+        self._input_dim = self.family.action_dim + 1 + self.family.state_dim
+        self._initial = jax.jit(self.planning.initial, static_argnums=1)
+        self._update = jax.jit(self._update_fn)
+        self._act = jax.jit(self._act_fn)
+        self._fantasise = jax.jit(self._fantasise_fn)
+        self._pool_scores = jax.jit(self._pool_scores_fn)
+        self._moments = jax.jit(self._moments_fn)
+        self._diagnostics = jax.jit(self._diagnostics_fn)
+
+    def unsupported_reason(self, space: DesignSpace) -> str | None:
+        if any(p.type == "categorical" for p in space.parameters):
+            return f"{self.id} takes continuous and integer parameters only"
+        if space.frame_dim > self.family.action_dim:
+            return f"{self.id} was trained for up to {self.family.action_dim} parameters"
+        return None
+
+    # --- frame <-> network --------------------------------------------------------------
+    def group(self, space: DesignSpace) -> Group:
+        size = space.frame_dim
+        matching = [g for g in self.family.groups if g.size == size]
+        return next((g for g in matching if g.prior == self.prior), matching[0])
+
+    def action_vector(self, space: DesignSpace, x: np.ndarray) -> np.ndarray:
+        padded = np.zeros((*np.shape(x)[:-1], self.family.action_dim), np.float32)
+        padded[..., : space.frame_dim] = np.asarray(x, np.float32)
+        return padded
+
+    # --- the Laplace readout z = f(x; phi) ---------------------------------------------
+    def _readout(self, params):
+        a_dim = self.family.action_dim
+
+        def readout(phi, u):
+            action, outcome, state = u[:a_dim], u[a_dim], u[a_dim + 1 :]
+            _, belief = self.net.apply(
+                params, self._codec.from_phi(phi), action, outcome, state, False,
+                method="encode_step",
+            )  # fmt: skip
+            return belief.mean
+
+        return readout
+
+    # --- belief <-> arrays --------------------------------------------------------------
+    def _to_belief(self, hyper: HyperState, lap: laplace.LaplaceState, extra: dict) -> Belief:
+        belief = {f"carry_{i}": np.asarray(c) for i, c in enumerate(jax.tree.leaves(hyper.carry))}
+        belief.update(
+            mean=np.asarray(hyper.belief.mean),
+            log_std=np.asarray(hyper.belief.log_std),
+            t=np.asarray(hyper.features.t),
+            best=np.asarray(hyper.features.best),
+            best_found=np.asarray(hyper.features.best_found),
+            mask=np.asarray(hyper.features.mask),
+            laplace_inputs=np.asarray(lap.inputs),
+            laplace_count=np.asarray(lap.count),
+            precision=np.asarray(lap.precision),
+            **extra,
+        )
+        return belief
+
+    def _hyper(self, belief: Belief) -> HyperState:
+        structure = self._carry_structure
+        leaves = [jnp.asarray(belief[f"carry_{i}"]) for i in range(structure.num_leaves)]
+        features = Features(
+            jnp.asarray(belief["t"], jnp.int32),
+            jnp.asarray(belief["best"], jnp.float32),
+            jnp.asarray(belief["best_found"], jnp.float32),
+            jnp.asarray(belief["mask"], jnp.float32),
+        )
+        gaussian = Gaussian(jnp.asarray(belief["mean"]), jnp.asarray(belief["log_std"]))
+        return HyperState(jax.tree.unflatten(structure, leaves), gaussian, features)
+
+    @staticmethod
+    def _laplace(belief: Belief) -> laplace.LaplaceState:
+        return laplace.LaplaceState(
+            jnp.asarray(belief["laplace_inputs"]),
+            jnp.asarray(belief["laplace_count"]),
+            jnp.asarray(belief["precision"]),
+        )
+
+    def init_belief(
+        self,
+        space: DesignSpace,
+        seed: int,
+        reward: Literal["best_found", "cumulative"] = "best_found",
+    ) -> Belief:
+        best_found = float(reward == "best_found" and "best_found" in self.family.reward_modes)
+        hyper = self._initial(self.params, self.group(space), best_found)
+        lap = laplace.init(
+            self.window, self._input_dim, self.net.config.latent_dim, self.prior_precision
+        )
+        extra = {
+            "previous_mean": np.asarray(hyper.belief.mean),
+            "previous_precision": np.asarray(lap.precision),
+            "nll": np.zeros((0,), np.float32),
+        }
+        return self._to_belief(hyper, lap, extra)
+
+    # --- update -------------------------------------------------------------------------
+    def _update_fn(self, params, hyper: HyperState, lap, action_vec, outcome, key):
+        nll = -self.planning.predictive_log_prob(params, key, hyper, action_vec, outcome)
+        new = self.planning.absorb(params, hyper, action_vec, outcome)
+        state = feature_vector(new.features, self.family.horizon)
+        u = jnp.concatenate([action_vec, outcome[None], state])
+        phi = self._codec.to_phi(new.carry)
+        lap = laplace.update(self._readout(params), lap, phi, u, self.variant)
+        return new, lap, nll
+
+    def update(self, space: DesignSpace, belief: Belief, x: np.ndarray, y: float) -> Belief:
+        hyper = self._hyper(belief)
+        g = self.group(space)
+        outcome = jnp.float32((float(y) - g.outcome_mean) / g.outcome_std)
+        key = jax.random.key(int(belief["t"]))
+        new, lap, nll = self._update(
+            self.params, hyper, self._laplace(belief), self.action_vector(space, x), outcome, key
+        )
+        extra = {
+            "previous_mean": np.asarray(belief["mean"]),
+            "previous_precision": np.asarray(belief["precision"]),
+            "nll": np.append(belief["nll"], float(nll))[-self.ood_window :],
+        }
+        return self._to_belief(new, lap, extra)
+
+    # --- propose ------------------------------------------------------------------------
+    def _act_fn(self, params, hyper: HyperState, key):
+        return box_sample(key, self.planning.policy(params, hyper)) * hyper.features.mask
+
+    def _fantasise_fn(self, params, hyper: HyperState, action_vec, key):
+        """Absorb the predictive mean outcome at ``action_vec`` (a believer fill)."""
+        mean, _ = self.planning.predictive_moments(params, key, hyper, action_vec)
+        return self.planning.absorb(params, hyper, action_vec, mean)
+
+    def _pool_scores_fn(self, params, hyper: HyperState, pool, free, key):
+        """Gumbel-perturbed policy log-densities of the pool's pre-tanh preimages."""
+        dist = self.planning.policy(params, hyper)
+        pre_tanh = jnp.arctanh(jnp.clip(2.0 * pool - 1.0, -1.0 + _EDGE, 1.0 - _EDGE))
+        log_density = jnp.sum(gaussian_log_prob(dist, pre_tanh) * hyper.features.mask, axis=-1)
+        gumbel = jax.random.gumbel(key, log_density.shape)
+        return jnp.where(free, log_density + gumbel, -jnp.inf)
+
+    def propose(
+        self,
+        space: DesignSpace,
+        belief: Belief,
+        pending: np.ndarray,
+        count: int,
+        budget: PlanningBudget,
+        key: jax.Array,
+        excluded: np.ndarray | None = None,
+    ) -> Proposal:
+        hyper = self._hyper(belief)
+        fantasy_key, act_key = jax.random.split(key)
+        pending = self.action_vector(space, np.asarray(pending).reshape(-1, space.frame_dim))
+        for x, k in zip(pending, jax.random.split(fantasy_key, len(pending)), strict=True):
+            hyper = self._fantasise(self.params, hyper, jnp.asarray(x), k)
+        if space.is_pool:
+            return self._propose_pool(space, hyper, count, act_key, excluded)
+        points = []
+        for k in jax.random.split(act_key, count):
+            choose_key, fantasy = jax.random.split(k)
+            action = np.asarray(self._act(self.params, hyper, choose_key))
+            points.append(space.project(action[: space.frame_dim]))
+            chosen = jnp.asarray(self.action_vector(space, points[-1]))
+            hyper = self._fantasise(self.params, hyper, chosen, fantasy)
+        return Proposal(np.stack(points))
+
+    def _propose_pool(self, space, hyper, count, key, excluded) -> Proposal:
+        free = np.ones(len(space.pool), bool) if excluded is None else ~np.asarray(excluded)
+        if free.sum() < count:
+            raise ValueError(f"only {int(free.sum())} unused candidates left, {count} requested")
+        pool = self.action_vector(space, space.pool)
+        chosen = []
+        for k in jax.random.split(key, count):
+            choose_key, fantasy = jax.random.split(k)
+            scores = self._pool_scores(self.params, hyper, pool, free, choose_key)
+            index = int(np.argmax(scores))
+            chosen.append(index)
+            free = free.copy()
+            free[index] = False
+            hyper = self._fantasise(self.params, hyper, jnp.asarray(pool[index]), fantasy)
+        index = np.asarray(chosen)
+        return Proposal(space.pool[index], index)
+
+    # --- summaries ----------------------------------------------------------------------
+    def _moments_fn(self, params, hyper, actions, key):
+        keys = jax.random.split(key, actions.shape[0])
+        moments = jax.vmap(self.planning.predictive_moments, (None, 0, None, 0))
+        return moments(params, keys, hyper, actions)
+
+    @staticmethod
+    def _diagnostics_fn(current: laplace.GaussianBelief, previous: laplace.GaussianBelief):
+        return laplace.entropy(current), laplace.kl_divergence(current, previous)
+
+    def summarize(self, space: DesignSpace, belief: Belief, query: np.ndarray) -> BeliefSummary:
+        hyper = self._hyper(belief)
+        query = np.asarray(query, np.float32).reshape(-1, space.frame_dim)
+        actions = jnp.asarray(self.action_vector(space, query))
+        mean, std = self._moments(self.params, hyper, actions, jax.random.key(0))
+        g = self.group(space)
+        current = laplace.GaussianBelief(
+            jnp.asarray(belief["mean"]), jnp.asarray(belief["precision"])
+        )
+        previous = laplace.GaussianBelief(
+            jnp.asarray(belief["previous_mean"]), jnp.asarray(belief["previous_precision"])
+        )
+        entropy, kl = self._diagnostics(current, previous)
+        step = int(belief["t"])
+        return BeliefSummary(
+            step=step,
+            entropy=float(entropy),
+            consecutive_kl=float(kl) if step else 0.0,
+            ood_score=self.ood_score(belief),
+            mean=(np.asarray(mean) * g.outcome_std + g.outcome_mean).astype(float),
+            std=(np.asarray(std) * g.outcome_std).astype(float),
+        )
+
+    def ood_score(self, belief: Belief) -> float:
+        """Recent predictive surprise, standardised against in-prior campaigns at that step."""
+        recent = np.asarray(belief["nll"])
+        if recent.size == 0 or self.ood is None:
+            return 0.0
+        step = min(int(belief["t"]), len(self.ood["mean"])) - 1
+        return float((recent.mean() - self.ood["mean"][step]) / self.ood["std"][step])
+
+
+# --- campaign traces: OOD calibration and Laplace diagnostics --------------------------------
+
+
+class CampaignTrace(NamedTuple):
+    """Per observation t = 1..T of a batch of campaigns ``[B, T]``."""
+
+    nll: jax.Array  # predictive NLL of y_t before absorbing it (standardised units)
+    entropy: jax.Array  # Laplace entropy after absorbing y_t
+    consecutive_kl: jax.Array  # KL(b_t || b_{t-1}) of the Laplace belief
+    simple_regret: jax.Array  # raw optimum minus the best noise-free value so far
+    vrnn_entropy: jax.Array  # the same two diagnostics of the learned VRNN belief head
+    vrnn_kl: jax.Array
+
+
+def trace_campaigns(
+    agent: RL2Agent, family: TaskFamily, campaigns: Campaigns, optimum: jax.Array, key: jax.Array
+) -> CampaignTrace:
+    """Run the agent's policy on ``campaigns`` of ``family`` (the training frame, or another
+    prior's for out-of-distribution campaigns) and replay them through ``update``."""
+    act_key, nll_key = jax.random.split(key)
+    traj = rollout(agent.config, family, agent.params, act_key, campaigns)
+    per_group = traj.reward.shape[0] // len(family.groups)
+    hyper = jax.tree.map(
+        lambda *x: jnp.concatenate(x),
+        *[
+            jax.vmap(lambda b, g=g: agent.planning.initial(agent.params, g, b))(
+                campaigns.best_found[i * per_group : (i + 1) * per_group]
+            )
+            for i, g in enumerate(family.groups)
+        ],
+    )
+    lap = laplace.init(
+        agent.window, agent._input_dim, agent.net.config.latent_dim, agent.prior_precision
+    )
+    lap = jax.tree.map(lambda x: jnp.broadcast_to(x, (traj.reward.shape[0], *x.shape)), lap)
+    update = jax.vmap(agent._update_fn, (None, 0, 0, 0, 0, 0))
+
+    def one_step(loop, inputs):
+        hyper, lap = loop
+        action, outcome, step_key = inputs
+        keys = jax.random.split(step_key, action.shape[0])
+        new, new_lap, nll = update(agent.params, hyper, lap, action, outcome, keys)
+        current = laplace.GaussianBelief(new.belief.mean, new_lap.precision)
+        previous = laplace.GaussianBelief(hyper.belief.mean, lap.precision)
+        entropy = jax.vmap(laplace.entropy)(current)
+        kl = jax.vmap(laplace.kl_divergence)(current, previous)
+        learned = (gaussian_entropy(new.belief), gaussian_kl(new.belief, hyper.belief))
+        return (new, new_lap), (nll, entropy, kl, *learned)
+
+    time_major = (
+        jnp.swapaxes(traj.action, 0, 1),
+        jnp.swapaxes(traj.outcome, 0, 1),
+        jax.random.split(nll_key, family.horizon),
+    )
+    _, (nll, entropy, kl, vrnn_entropy, vrnn_kl) = jax.lax.scan(one_step, (hyper, lap), time_major)
+    regret = optimum[:, None] - jax.lax.cummax(traj.true_value, axis=1)
+    return CampaignTrace(nll.T, entropy.T, kl.T, regret, vrnn_entropy.T, vrnn_kl.T)
+
+
+def windowed_nll(nll: np.ndarray, window: int) -> np.ndarray:
+    """Mean of the last ``window`` NLLs at every step [B, T] (what ``ood_score`` averages)."""
+    cumulative = np.cumsum(np.pad(nll, ((0, 0), (1, 0))), axis=1)
+    steps = np.arange(1, nll.shape[1] + 1)
+    start = np.maximum(steps - window, 0)
+    return (cumulative[:, steps] - cumulative[:, start]) / (steps - start)
+
+
+def ood_statistics(trace: CampaignTrace, window: int = OOD_WINDOW) -> dict:
+    """Per-step mean and std of the windowed NLL over in-prior campaigns."""
+    recent = windowed_nll(np.asarray(trace.nll), window)
+    return {
+        "window": window,
+        "mean": recent.mean(axis=0).round(5).tolist(),
+        "std": np.maximum(recent.std(axis=0), 1e-3).round(5).tolist(),
+    }
+
+
+def calibrate(checkpoint: Path = CHECKPOINT, per_group: int = 32, seed: int = 20_000) -> dict:
+    """Write the OOD statistics of in-prior held-out campaigns into the model card."""
+    from agents.training.rl2 import held_out_campaigns
+
+    agent = RL2Agent(checkpoint)
+    held_out = held_out_campaigns(agent.family, seed, per_group)
+    trace = jax.jit(trace_campaigns, static_argnums=(0, 1))(
+        agent, agent.family, held_out.campaigns, held_out.optimum, jax.random.key(seed)
+    )
+    statistics = ood_statistics(trace) | {"campaigns": int(trace.nll.shape[0]), "seed": seed}
+    card_path = Path(checkpoint).with_suffix(".json")
+    card = json.loads(card_path.read_text())
+    card["ood_statistics"] = statistics
+    card_path.write_text(json.dumps(card, indent=2) + "\n")
+    return statistics
+
+
+if __name__ == "__main__":
+    print(json.dumps(calibrate(), indent=2))
