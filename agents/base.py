@@ -100,6 +100,20 @@ class Agent(ABC):
         """Diagnostics of the belief and the predictive at ``query`` [Q, frame_dim]."""
 
 
+def configure_belief(belief: Belief, horizon: int, reward: str) -> tuple[Belief, bool]:
+    """Tell an agent the campaign length and reward mode through the belief keys it
+    declares (``horizon``, ``reward``) right after ``init_belief``; returns whether the
+    agent takes the reward mode. The service and the benchmark harness both start
+    campaigns this way."""
+    belief = dict(belief)
+    if "horizon" in belief:
+        belief["horizon"] = np.array(horizon)
+    takes_reward = "reward" in belief
+    if takes_reward:
+        belief["reward"] = np.array(reward)
+    return belief, takes_reward
+
+
 def dumps_belief(belief: Belief) -> bytes:
     """Serialise a belief for a snapshot (npz: portable, no pickle)."""
     buffer = io.BytesIO()

@@ -35,7 +35,7 @@ from rich.table import Table
 
 import simulators
 from agents import registry
-from agents.base import Agent, Belief, PlanningBudget
+from agents.base import Agent, PlanningBudget, configure_belief
 from agents.space import DesignSpace
 from benchmarks import stats
 
@@ -76,18 +76,6 @@ def resolve_agent(agent_id: str) -> Agent:
         hint = "" if extra else " (botorch-logei and botorch-ucb need the 'bench' extra)"
         raise ValueError(f"unknown agent {agent_id!r}; available: {available_agents()}{hint}")
     return extra[agent_id]()
-
-
-def configure_belief(belief: Belief, steps: int, reward: str) -> tuple[Belief, bool]:
-    """Tell an agent the campaign length and reward mode through the belief keys it declares
-    (``horizon``, ``reward``); returns whether the agent takes the reward mode."""
-    belief = dict(belief)
-    if "horizon" in belief:
-        belief["horizon"] = np.array(steps)
-    takes_reward = "reward" in belief
-    if takes_reward:
-        belief["reward"] = np.array(reward)
-    return belief, takes_reward
 
 
 # --- suites --------------------------------------------------------------------------------
