@@ -21,14 +21,23 @@ replaying the observation log rebuilds the same proposals.
 
 from __future__ import annotations
 
-from typing import ClassVar
+from collections.abc import Callable, Hashable
+from dataclasses import dataclass
+from typing import Any, ClassVar
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from scipy.stats import qmc
 
-from agents.base import Agent, Belief, BeliefSummary, PlanningBudget, Proposal
+from agents.base import (
+    Agent,
+    Belief,
+    BeliefSummary,
+    PlanningBudget,
+    Proposal,
+    ProposalRequest,
+)
 from agents.baselines import acquisition, gp_model
 from agents.baselines.gp_model import GPData, GPParams, GPPosterior
 from agents.space import DesignSpace
@@ -146,12 +155,16 @@ class GPAgent(Agent):
 
     def _fit(self, belief: Belief, extra: int, key: jax.Array) -> GPPosterior:
         """Posterior on the standardised observations, with room for ``extra`` fantasies."""
-        x, y = belief["x"], belief["y"]
-        data = gp_model.pad(x, Standardiser(y)(y), gp_model.capacity(len(y) + extra))
-        if len(y) == 0:
-            return gp_model.condition(gp_model.default_params(x.shape[1]), data)
+        data = self._padded(belief, extra)
+        if len(belief["y"]) == 0:
+            return gp_model.condition(gp_model.default_params(data.x.shape[1]), data)
         params = gp_model.fit(data, key, restarts=self.fit_restarts, steps=self.fit_steps)
         return gp_model.condition(params, data)
+
+    @staticmethod
+    def _padded(belief: Belief, extra: int) -> GPData:
+        x, y = belief["x"], belief["y"]
+        return gp_model.pad(x, Standardiser(y)(y), gp_model.capacity(len(y) + extra))
 
     def propose(
         self,
@@ -163,6 +176,49 @@ class GPAgent(Agent):
         key: jax.Array,
         excluded: np.ndarray | None = None,
     ) -> Proposal:
+        request = ProposalRequest(space, belief, pending, count, budget, key, excluded)
+        return self.propose_many([request])[0]
+
+    def propose_many(self, requests: list[ProposalRequest]) -> list[Proposal]:
+        """Requests whose data buffers have the same shape are fitted by one vmapped
+        ``fit_many`` and, for box campaigns, get their first batch item from one vmapped
+        ``maximize_many``; vmapping changes no number, so each proposal equals the one a
+        lone ``propose`` returns."""
+        plans = [self._plan(request) for request in requests]
+        searches = [p for p in plans if isinstance(p, _Plan)]
+        for p in searches:
+            if len(p.request.belief["y"]) == 0:  # no data to fit (initial_design = 0)
+                p.post = gp_model.condition(gp_model.default_params(p.data.x.shape[1]), p.data)
+        fitted = [p for p in searches if p.post is None]
+        for group in _groups(fitted, lambda p: p.data.x.shape):
+            params = gp_model.fit_many(
+                _stack([p.data for p in group]),
+                _stack([p.fit_key for p in group]),
+                restarts=self.fit_restarts,
+                steps=self.fit_steps,
+            )
+            for i, p in enumerate(group):
+                p.post = gp_model.condition(jax.tree.map(lambda leaf, i=i: leaf[i], params), p.data)
+        for p in searches:
+            for x in p.pending:
+                p.post = gp_model.believe(p.post, jnp.asarray(x, jnp.float32))
+        if self.kind != "thompson":
+            box = [p for p in searches if not p.request.space.is_pool]
+            for group in _groups(box, lambda p: p.data.x.shape):
+                relaxed, _ = acquisition.maximize_many(
+                    _stack([p.post for p in group]),
+                    _stack([jnp.asarray(p.incumbent, jnp.float32) for p in group]),
+                    _stack([p.first_search_key for p in group]),
+                    self.kind,
+                    self.beta,
+                )
+                for i, p in enumerate(group):
+                    p.first_relaxed = np.asarray(relaxed[i], float)
+        return [p.finish(self) if isinstance(p, _Plan) else p for p in plans]
+
+    def _plan(self, request: ProposalRequest) -> Proposal | _Plan:
+        """The initial design straight away, or what the model-based search needs."""
+        space, belief, pending, count, _, key, excluded = request
         pending = np.asarray(pending, float).reshape(-1, space.frame_dim)
         free = np.ones(len(space.pool), bool) if space.is_pool else None
         if free is not None and excluded is not None:
@@ -176,14 +232,20 @@ class GPAgent(Agent):
                 return Proposal(points)
             return self._nearest_free(space, points, free)
         fit_key, search_key = jax.random.split(key)
-        post = self._fit(belief, len(pending) + count, fit_key)
-        for x in pending:
-            post = gp_model.believe(post, jnp.asarray(x, jnp.float32))
+        return _Plan(
+            request, pending, free, self._padded(belief, len(pending) + count), fit_key, search_key
+        )
+
+    def _search(self, plan: _Plan) -> Proposal:
+        """Greedy batch: each pick is fantasised before the next."""
+        space, belief, _, count, *_ = plan.request
+        post, free = plan.post, plan.free
         chosen: list[np.ndarray] = []
         indices: list[int] = []
-        for slot_key in jax.random.split(search_key, count):
+        for slot, slot_key in enumerate(jax.random.split(plan.search_key, count)):
             if free is None:
-                x = self._search_box(space, post, belief, chosen, slot_key)
+                relaxed = plan.first_relaxed if slot == 0 else None
+                x = self._search_box(space, post, belief, chosen, slot_key, relaxed)
             else:
                 index = self._search_pool(space, post, free, slot_key)
                 free[index] = False
@@ -228,15 +290,18 @@ class GPAgent(Agent):
         belief: Belief,
         chosen: list[np.ndarray],
         key: jax.Array,
+        relaxed: np.ndarray | None = None,
     ) -> np.ndarray:
-        """Best projected point not already in the batch (a random valid one if all are)."""
+        """Best projected point not already in the batch (a random valid one if all are);
+        ``relaxed``: the ascent's end points when a merged call has already run it."""
         search_key, sample_key, fallback_key = jax.random.split(key, 3)
         if self.kind == "thompson":
             candidates = self._thompson_candidates(space, belief, search_key)
             values = _joint_sample(post, jnp.asarray(candidates, jnp.float32), sample_key)
         else:
-            incumbent = jnp.asarray(belief["x"][np.argmax(belief["y"])], jnp.float32)
-            relaxed, _ = acquisition.maximize(post, incumbent, search_key, self.kind, self.beta)
+            if relaxed is None:
+                incumbent = jnp.asarray(_incumbent(belief), jnp.float32)
+                relaxed, _ = acquisition.maximize(post, incumbent, search_key, self.kind, self.beta)
             candidates = space.project(np.asarray(relaxed, float))
             values = acquisition.evaluate(
                 post, jnp.asarray(candidates, jnp.float32), self.kind, self.beta
@@ -298,6 +363,50 @@ class GPAgent(Agent):
             steps=self.fit_steps,
         )
         return float(_surprise(params, gp_model.pad(x, standardise(y), size), jnp.asarray(n)))
+
+
+def _incumbent(belief: Belief) -> np.ndarray:
+    return belief["x"][np.argmax(belief["y"])]
+
+
+def _stack(trees: list) -> Any:
+    """Stacked along a new leading axis, padded (by repeating the last) to a power of two so
+    that merged calls compile for a few batch sizes only."""
+    padded = trees + trees[-1:] * ((1 << (len(trees) - 1).bit_length()) - len(trees))
+    return jax.tree.map(lambda *leaves: jnp.stack(leaves), *padded)
+
+
+def _groups(plans: list[_Plan], key: Callable[[_Plan], Hashable]) -> list[list[_Plan]]:
+    grouped: dict[Hashable, list[_Plan]] = {}
+    for plan in plans:
+        grouped.setdefault(key(plan), []).append(plan)
+    return list(grouped.values())
+
+
+@dataclass
+class _Plan:
+    """One request between its (possibly merged) fit and search."""
+
+    request: ProposalRequest
+    pending: np.ndarray  # [P, frame_dim]
+    free: np.ndarray | None  # [N] pool members still proposable
+    data: GPData  # the padded, standardised observations
+    fit_key: jax.Array
+    search_key: jax.Array
+    post: GPPosterior | None = None  # after the fit and the pending fantasies
+    first_relaxed: np.ndarray | None = None  # merged ascent end points for the first item
+
+    @property
+    def incumbent(self) -> np.ndarray:
+        return _incumbent(self.request.belief)
+
+    @property
+    def first_search_key(self) -> jax.Array:
+        """The key ``_search_box`` would pass to ``maximize`` for the first batch item."""
+        return jax.random.split(jax.random.split(self.search_key, self.request.count)[0], 3)[0]
+
+    def finish(self, agent: GPAgent) -> Proposal:
+        return agent._search(self)
 
 
 @jax.jit

@@ -10,6 +10,11 @@ Hyperparameters are MAP estimates in log space under the priors BoTorch uses for
 SingleTaskGP (length-scale LogNormal(sqrt(2) + log(d) / 2, sqrt(3)), noise variance
 LogNormal(-4, 1)) plus LogNormal(0, 1.5) on the signal variance, clipped to bounds that keep
 float32 Cholesky factors stable; Adam from a few random restarts, the best fit kept.
+
+On CPU, jaxlib's Cholesky and triangular-solve kernels call the LAPACK/BLAS of scipy's
+OpenBLAS, which goes multi-threaded from about 32 rows; on a loaded machine every such call
+then waits for its helper threads to be scheduled (20-90 ms instead of 20-50 us), so a fit
+of 400 gradient steps took seconds. Importing this module limits OpenBLAS to one thread.
 """
 
 from __future__ import annotations
@@ -22,11 +27,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+import scipy.linalg  # noqa: F401  loads scipy's OpenBLAS now, so the limit below reaches it
+import threadpoolctl
 
 LOG_LENGTHSCALE_BOUNDS = (math.log(5e-3), math.log(1e2))
 LOG_SIGNAL_BOUNDS = (math.log(5e-2), math.log(2e1))
 LOG_NOISE_BOUNDS = (math.log(1e-4), math.log(1.0))
 _LOG_2PI = math.log(2.0 * math.pi)
+
+threadpoolctl.threadpool_limits(1, user_api="blas")
 
 
 class GPParams(NamedTuple):
@@ -148,6 +157,12 @@ def fit(data: GPData, key: jax.Array, restarts: int = 4, steps: int = 100) -> GP
 
     fitted, losses = jax.vmap(run)(starts)
     return jax.tree.map(lambda leaf: leaf[jnp.argmin(losses)], fitted)
+
+
+@partial(jax.jit, static_argnames=("restarts", "steps"))
+def fit_many(data: GPData, keys: jax.Array, restarts: int = 4, steps: int = 100) -> GPParams:
+    """``fit`` vmapped over a leading axis of equally padded buffers (several campaigns)."""
+    return jax.vmap(partial(fit, restarts=restarts, steps=steps))(data, keys)
 
 
 def predict(post: GPPosterior, xq: jax.Array) -> tuple[jax.Array, jax.Array]:
