@@ -16,6 +16,7 @@ run: $(STAMP)
 	$(BIN)/basil serve
 
 test: $(STAMP)
+	scripts/ensure-chromium
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
 

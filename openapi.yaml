@@ -873,6 +873,10 @@ paths:
               schema:
                 $ref: '#/components/schemas/AgentList'
           description: Successful Response
+        '400':
+          content:
+            application/problem+json: {}
+          description: problem details (RFC 9457)
         '401':
           content:
             application/problem+json: {}
@@ -922,6 +926,10 @@ paths:
               schema:
                 $ref: '#/components/schemas/ApiKeyOut'
           description: Successful Response
+        '400':
+          content:
+            application/problem+json: {}
+          description: problem details (RFC 9457)
         '401':
           content:
             application/problem+json: {}
@@ -988,6 +996,10 @@ paths:
               schema:
                 $ref: '#/components/schemas/CampaignList'
           description: Successful Response
+        '400':
+          content:
+            application/problem+json: {}
+          description: problem details (RFC 9457)
         '401':
           content:
             application/problem+json: {}
@@ -1030,7 +1042,9 @@ paths:
         required: false
         schema:
           anyOf:
-          - type: string
+          - maxLength: 255
+            minLength: 1
+            type: string
           - type: 'null'
           description: 'repeat-safe retries: same key + same body -> the first response, nothing changed'
           title: Idempotency-Key
@@ -1047,6 +1061,10 @@ paths:
               schema:
                 $ref: '#/components/schemas/CampaignOut'
           description: Successful Response
+        '400':
+          content:
+            application/problem+json: {}
+          description: problem details (RFC 9457)
         '401':
           content:
             application/problem+json: {}
@@ -1098,6 +1116,10 @@ paths:
               schema:
                 $ref: '#/components/schemas/CampaignOut'
           description: Successful Response
+        '400':
+          content:
+            application/problem+json: {}
+          description: problem details (RFC 9457)
         '401':
           content:
             application/problem+json: {}
@@ -1147,6 +1169,10 @@ paths:
               schema:
                 $ref: '#/components/schemas/CampaignOut'
           description: Successful Response
+        '400':
+          content:
+            application/problem+json: {}
+          description: problem details (RFC 9457)
         '401':
           content:
             application/problem+json: {}
@@ -1207,6 +1233,10 @@ paths:
               schema:
                 $ref: '#/components/schemas/BeliefOut'
           description: Successful Response
+        '400':
+          content:
+            application/problem+json: {}
+          description: problem details (RFC 9457)
         '401':
           content:
             application/problem+json: {}
@@ -1285,6 +1315,10 @@ paths:
               schema:
                 $ref: '#/components/schemas/ExperimentList'
           description: Successful Response
+        '400':
+          content:
+            application/problem+json: {}
+          description: problem details (RFC 9457)
         '401':
           content:
             application/problem+json: {}
@@ -1341,6 +1375,10 @@ paths:
               schema:
                 $ref: '#/components/schemas/ExperimentOut'
           description: Successful Response
+        '400':
+          content:
+            application/problem+json: {}
+          description: problem details (RFC 9457)
         '401':
           content:
             application/problem+json: {}
@@ -1406,6 +1444,10 @@ paths:
               schema:
                 $ref: '#/components/schemas/HistoryList'
           description: Successful Response
+        '400':
+          content:
+            application/problem+json: {}
+          description: problem details (RFC 9457)
         '401':
           content:
             application/problem+json: {}
@@ -1455,7 +1497,9 @@ paths:
         required: false
         schema:
           anyOf:
-          - type: string
+          - maxLength: 255
+            minLength: 1
+            type: string
           - type: 'null'
           description: 'repeat-safe retries: same key + same body -> the first response, nothing changed'
           title: Idempotency-Key
@@ -1472,6 +1516,10 @@ paths:
               schema:
                 $ref: '#/components/schemas/ObservationsOut'
           description: Successful Response
+        '400':
+          content:
+            application/problem+json: {}
+          description: problem details (RFC 9457)
         '401':
           content:
             application/problem+json: {}
@@ -1521,7 +1569,9 @@ paths:
         required: false
         schema:
           anyOf:
-          - type: string
+          - maxLength: 255
+            minLength: 1
+            type: string
           - type: 'null'
           description: 'repeat-safe retries: same key + same body -> the first response, nothing changed'
           title: Idempotency-Key
@@ -1544,6 +1594,10 @@ paths:
               schema:
                 $ref: '#/components/schemas/JobOut'
           description: 'with async: the queued job'
+        '400':
+          content:
+            application/problem+json: {}
+          description: problem details (RFC 9457)
         '401':
           content:
             application/problem+json: {}
@@ -1594,6 +1648,10 @@ paths:
               schema:
                 $ref: '#/components/schemas/JobOut'
           description: Successful Response
+        '400':
+          content:
+            application/problem+json: {}
+          description: problem details (RFC 9457)
         '401':
           content:
             application/problem+json: {}
@@ -1644,6 +1702,10 @@ paths:
               schema:
                 $ref: '#/components/schemas/JobOut'
           description: Successful Response
+        '400':
+          content:
+            application/problem+json: {}
+          description: problem details (RFC 9457)
         '401':
           content:
             application/problem+json: {}

@@ -5,11 +5,13 @@ from __future__ import annotations
 import contextlib
 import logging
 
-from fastapi import FastAPI
+from fastapi import FastAPI, Response
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.routing import APIRoute
 
-from service import errors
+from agents import registry
+from service import errors, executor, metrics
+from service.api import ui
 from service.api.deps import Runtime
 from service.api.routes import router
 from service.db import Database, upgrade
@@ -35,6 +37,10 @@ def create_app(settings: Settings | None = None, *, migrate: bool = True) -> Fas
         if migrate:
             upgrade(settings.url)
         runtime = app.state.runtime = _runtime(settings)
+        app.state.metrics = metrics.app_registry(runtime.db)
+        metrics.listen_to_jax()
+        hosted = [registry.get_agent(a) for a in registry.agent_ids()] if settings.warm_up else []
+        executor.start(settings.jax_cache_dir, settings.merge_proposals, warm_up=hosted)
         if runtime.worker is not None:
             runtime.worker.start()
         try:
@@ -42,6 +48,7 @@ def create_app(settings: Settings | None = None, *, migrate: bool = True) -> Fas
         finally:
             if runtime.worker is not None:
                 runtime.worker.stop()
+            executor.stop()
             runtime.db.dispose()
 
     app = FastAPI(
@@ -53,6 +60,7 @@ def create_app(settings: Settings | None = None, *, migrate: bool = True) -> Fas
     )
     errors.install(app)
     app.include_router(router)
+    ui.install(app)
 
     @app.get("/healthz", response_model=Health, tags=["health"])
     def healthz() -> dict[str, str]:
@@ -66,6 +74,11 @@ def create_app(settings: Settings | None = None, *, migrate: bool = True) -> Fas
             raise Problem(503, "database-unavailable", "the database does not answer") from None
         return {"status": "ready"}
 
+    @app.get("/metrics", include_in_schema=False)
+    def prometheus_metrics() -> Response:
+        """Prometheus text format; not part of the REST contract (openapi.yaml)."""
+        return Response(metrics.render(app.state.metrics), media_type=metrics.CONTENT_TYPE)
+
     if settings.cors_origins:
         app.add_middleware(
             CORSMiddleware,
@@ -74,6 +87,7 @@ def create_app(settings: Settings | None = None, *, migrate: bool = True) -> Fas
             allow_headers=["*"],
         )
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
+    app.add_middleware(metrics.RequestTimer)  # outermost: times 413s and CORS answers too
     return app
 
 

@@ -18,10 +18,18 @@ import numpy as np
 from sqlalchemy import Select, func, select, tuple_
 from sqlalchemy.orm import Session
 
-from agents.base import Agent, Belief, PlanningBudget, Proposal, dumps_belief, loads_belief
+from agents.base import (
+    Agent,
+    Belief,
+    PlanningBudget,
+    Proposal,
+    configure_belief,
+    dumps_belief,
+    loads_belief,
+)
 from agents.registry import agent_ids, get_agent
 from agents.space import DesignSpace, DesignSpaceError, Objective
-from service import executor
+from service import executor, metrics
 from service.db import Database, bump
 from service.errors import Problem
 from service.models import (
@@ -285,9 +293,15 @@ def _log(session: Session, campaign_id: str) -> Sequence[Observation]:
     ).all()
 
 
+def initial_belief(setup: Setup, campaign: Campaign) -> Belief:
+    """The agent's prior belief, told the campaign's budget and reward mode."""
+    belief = setup.agent.init_belief(setup.space, campaign.seed)
+    return configure_belief(belief, campaign.budget, campaign.reward)[0]
+
+
 def rebuild_belief(session: Session, campaign: Campaign, setup: Setup) -> tuple[Belief, int, int]:
     """The belief from the log alone: (belief, step, seq)."""
-    belief = setup.agent.init_belief(setup.space, campaign.seed)
+    belief = initial_belief(setup, campaign)
     step = seq = 0
     for entry in _log(session, campaign.id):
         seq = entry.seq
@@ -436,7 +450,7 @@ def create_campaign(
         session.add(campaign)
         session.flush()
         setup = Setup(space, Objective(**campaign.objective), agent)
-        save_belief(session, campaign.id, setup, agent.init_belief(space, seed), 0, 0)
+        save_belief(session, campaign.id, setup, initial_belief(setup, campaign), 0, 0)
         out = campaign_out(session, campaign)
         if finish:
             finish(session, 201, out)
@@ -735,6 +749,8 @@ def observe(
         out = {"observations": acks, "version": bump(campaign), "step": step}
         if finish:
             finish(session, 200, out)
+    failed = sum(c.item.failed for c in checked)
+    metrics.count_observations(len(checked) - failed, failed)  # counted once committed
     return out
 
 

@@ -32,6 +32,15 @@ class Settings(BaseSettings):
         "auto", description="auto | inprocess | procrastinate (auto: by database)"
     )
     job_poll_s: float = 1.0
+    compilation_cache_dir: Path | None = Field(
+        default=None, description="persistent JAX compilation cache; default: data_dir/jax-cache"
+    )
+    merge_proposals: bool = Field(
+        False,
+        description="serve concurrent same-shape proposals with one vmapped planner call "
+        "(off by default: on CPU it did not pay, see benchmarks/service_load.py)",
+    )
+    warm_up: bool = Field(True, description="compile the hosted agents' planners at start")
     log_level: str = "info"
 
     @field_validator("database_url")
@@ -45,6 +54,10 @@ class Settings(BaseSettings):
     @cached_property
     def url(self) -> str:
         return self.database_url or f"sqlite:///{self.data_dir / 'basil.db'}"
+
+    @property
+    def jax_cache_dir(self) -> Path:
+        return self.compilation_cache_dir or self.data_dir / "jax-cache"
 
     @property
     def is_sqlite(self) -> bool:

@@ -41,6 +41,12 @@ def get_principal(
     runtime: RuntimeDep,
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
 ) -> Principal:
+    return authenticate(request, runtime, credentials.credentials if credentials else None)
+
+
+def authenticate(request: Request, runtime: Runtime, token: str | None) -> Principal:
+    """The caller of ``token`` (a bearer key from a header or the dashboard's cookie), under
+    the failed-authentication rate limit; raises 429 or 401 problems."""
     address = request.client.host if request.client else "unknown"
     wait = runtime.limiter.retry_after(address)
     if wait is not None:
@@ -51,9 +57,9 @@ def get_principal(
             headers={"Retry-After": str(wait)},
         )
     principal = None
-    if credentials is not None:
+    if token:
         with runtime.db.read() as session:
-            principal = runtime.auth.authenticate(session, credentials.credentials)
+            principal = runtime.auth.authenticate(session, token)
     if principal is None:
         runtime.limiter.fail(address)
         raise Problem(
@@ -82,6 +88,8 @@ IdempotencyKey = Annotated[
     str | None,
     Header(
         alias="Idempotency-Key",
+        min_length=1,
+        max_length=255,
         description="repeat-safe retries: same key + same body "
         "-> the first response, nothing changed",
     ),

@@ -43,8 +43,9 @@ from service.security import create_key
 
 router = APIRouter(prefix="/v1")
 PROBLEM = {"description": "problem details (RFC 9457)", "content": {"application/problem+json": {}}}
+# 400: a body that is not even readable (e.g. not UTF-8), which FastAPI refuses itself.
 ERRORS: dict[int | str, dict[str, Any]] = {
-    code: PROBLEM for code in (401, 403, 404, 409, 413, 422, 429)
+    code: PROBLEM for code in (400, 401, 403, 404, 409, 413, 422, 429)
 }
 
 

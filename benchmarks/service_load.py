@@ -1,0 +1,195 @@
+"""Proposal latency and throughput under concurrent load, with and without merging, and cold
+start with and without the persistent compilation cache, against a real ``basil serve``.
+
+    python benchmarks/service_load.py --json PATH [--repeats N] [--agent gp-ei]
+
+- Load: 1, 8 and 32 concurrent clients, each on its own campaign (a 2-D box holding ten
+  observations), each sending single proposals back to back and cancelling each proposed
+  experiment (so every request plans the same shape); p50/p99 of the proposal requests and
+  throughput (proposals per second of wall time, cancels included). The server is restarted
+  with ``BASIL_MERGE_PROPOSALS`` off and on; a warm-up round precedes every measurement.
+- Cold start: time from spawning ``basil serve`` (warm-up off) to the answer of the first
+  proposal on an existing campaign, once with an empty compilation cache, once with the
+  cache that first run filled.
+Clients and server share this machine's cores; SQLite.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+if __name__ == "__main__":
+    sys.path[0] = str(Path(__file__).resolve().parent.parent)  # see benchmarks/service.py
+
+from benchmarks.server_process import ServerProcess  # noqa: E402
+from service.client import BasilClient  # noqa: E402
+
+BOX = {"parameters": [{"name": f"x{i}", "type": "continuous", "low": 0.0, "high": 1.0}
+                      for i in range(2)]}
+OBJECTIVE = {"name": "y", "goal": "maximize"}
+CONCURRENCY = (1, 8, 32)
+TARGETS = {"p99_ms_32": 150.0, "throughput_ratio_32": 2.0}
+
+
+def _percentiles(seconds: list[float]) -> dict[str, float]:
+    ms = 1000.0 * np.asarray(seconds)
+    return {"p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99))}
+
+
+def _seeded_campaign(client: BasilClient, agent: str, seed: int) -> str:
+    cid = client.create_campaign(name=f"load {seed}", agent=agent, design_space=BOX,
+                                 objective=OBJECTIVE, budget=100_000, seed=seed)["id"]
+    rng = np.random.default_rng(seed)
+    results = []
+    for e in client.propose(cid, 10)["experiments"]:
+        x = np.array([e["parameters"]["x0"], e["parameters"]["x1"]])
+        results.append({"experiment_id": e["id"],
+                        "value": float(-np.sum((x - 0.3) ** 2) + 0.01 * rng.standard_normal())})
+    client.observe(cid, results)
+    return cid
+
+
+def _load(server: ServerProcess, campaigns: list[str], repeats: int) -> dict:
+    """Every client proposes ``repeats`` times on its own campaign, all starting together."""
+    clients = len(campaigns)
+    latencies: list[list[float]] = [[] for _ in range(clients)]
+    barrier = threading.Barrier(clients + 1)
+
+    def robot(index: int) -> None:
+        with BasilClient(server.base_url, server.admin_key, timeout=120.0) as client:
+            client.get_campaign(campaigns[index])
+            barrier.wait()
+            for _ in range(repeats):
+                start = time.perf_counter()
+                experiments = client.propose(campaigns[index], 1)["experiments"]
+                latencies[index].append(time.perf_counter() - start)
+                client.cancel_experiment(campaigns[index], experiments[0]["id"])
+
+    threads = [threading.Thread(target=robot, args=(i,)) for i in range(clients)]
+    for thread in threads:
+        thread.start()
+    barrier.wait()
+    start = time.perf_counter()
+    for thread in threads:
+        thread.join()
+    wall = time.perf_counter() - start
+    total = clients * repeats
+    return {"clients": clients, "proposals": total, "seconds": wall, "per_s": total / wall,
+            **_percentiles([s for client_s in latencies for s in client_s])}
+
+
+def load_runs(root: Path, agent: str, repeats: int, console: Console) -> list[dict]:
+    data_dir = root / "load"
+    rows = []
+    for merge in (False, True):
+        env = {"BASIL_MERGE_PROPOSALS": str(merge).lower(), "BASIL_WARM_UP": "true"}
+        with ServerProcess(data_dir, env=env) as server:
+            with BasilClient(server.base_url, server.admin_key, timeout=120.0) as admin:
+                existing = [c["id"] for c in admin.iter_campaigns()]
+                campaigns = existing or [_seeded_campaign(admin, agent, s)
+                                         for s in range(max(CONCURRENCY))]
+            for clients in CONCURRENCY:
+                _load(server, campaigns[:clients], 3)  # warm-up: compiles this batch size
+                row = {"merge": merge, **_load(server, campaigns[:clients], repeats)}
+                console.log(row)
+                rows.append(row)
+    return rows
+
+
+def _first_proposal_s(data_dir: Path, cache_dir: Path, campaign: str | None, agent: str):
+    env = {"BASIL_WARM_UP": "false", "BASIL_COMPILATION_CACHE_DIR": str(cache_dir)}
+    server = ServerProcess(data_dir, env=env)
+    start = time.perf_counter()
+    with server, BasilClient(server.base_url, server.admin_key, timeout=300.0) as client:
+        if campaign is None:  # the setup run: make the campaign
+            return _seeded_campaign(client, agent, 0), 0.0
+        client.propose(campaign, 1)
+        return campaign, time.perf_counter() - start
+
+
+def cold_start(root: Path, agent: str) -> dict:
+    data_dir = root / "cold"
+    campaign, _ = _first_proposal_s(data_dir, root / "setup-cache", None, agent)
+    cache = root / "cold-cache"
+    _, without = _first_proposal_s(data_dir, cache, campaign, agent)
+    entries = len(list(cache.iterdir()))
+    _, with_cache = _first_proposal_s(data_dir, cache, campaign, agent)
+    return {"without_cache_s": without, "with_cache_s": with_cache, "cache_entries": entries,
+            "ratio_without_over_with": without / with_cache}
+
+
+def summarise(rows: list[dict]) -> dict:
+    by = {(r["merge"], r["clients"]): r for r in rows}
+    return {
+        f"throughput_ratio_{c}": by[(True, c)]["per_s"] / by[(False, c)]["per_s"]
+        for c in CONCURRENCY
+    } | {f"p99_ratio_{c}": by[(True, c)]["p99_ms"] / by[(False, c)]["p99_ms"]
+         for c in CONCURRENCY}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--json", type=Path, required=True)
+    parser.add_argument("--repeats", type=int, default=10, help="proposals per client")
+    parser.add_argument("--agent", default="gp-ei")
+    args = parser.parse_args()
+    console = Console()
+    load_before = os.getloadavg()
+    with tempfile.TemporaryDirectory(prefix="basil-load-") as tmp:
+        root = Path(tmp)
+        rows = load_runs(root, args.agent, args.repeats, console)
+        cold = cold_start(root, args.agent)
+    ratios = summarise(rows)
+    merged_32 = next(r for r in rows if r["merge"] and r["clients"] == 32)
+    checks = {
+        "p99_ms_32": {"value": merged_32["p99_ms"], "target": TARGETS["p99_ms_32"],
+                      "met": merged_32["p99_ms"] <= TARGETS["p99_ms_32"]},
+        "throughput_ratio_32": {"value": ratios["throughput_ratio_32"],
+                                "target": TARGETS["throughput_ratio_32"],
+                                "met": ratios["throughput_ratio_32"]
+                                >= TARGETS["throughput_ratio_32"]},
+    }
+    result = {"agent": args.agent, "repeats": args.repeats, "load": rows, "ratios": ratios,
+              "cold_start": cold, "targets": checks, "machine": platform.platform(),
+              "cpus": os.cpu_count(), "load_average_before": load_before,
+              "load_average_after": os.getloadavg()}
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(result, indent=2))
+
+    table = Table(title=f"proposal load, {args.agent}, single proposals, own campaign each")
+    for column in ("merge", "clients", "p50 ms", "p99 ms", "proposals/s"):
+        table.add_column(column, justify="right")
+    for r in rows:
+        table.add_row(str(r["merge"]), str(r["clients"]), f"{r['p50_ms']:.1f}",
+                      f"{r['p99_ms']:.1f}", f"{r['per_s']:.1f}")
+    console.print(table)
+    ratio_table = Table(title="merging / no merging (same run)")
+    for column in ("clients", "throughput ratio", "p99 ratio"):
+        ratio_table.add_column(column, justify="right")
+    for c in CONCURRENCY:
+        ratio_table.add_row(str(c), f"{ratios[f'throughput_ratio_{c}']:.2f}",
+                            f"{ratios[f'p99_ratio_{c}']:.2f}")
+    console.print(ratio_table)
+    console.print(f"cold start to first proposal: {cold['without_cache_s']:.1f} s without cache, "
+                  f"{cold['with_cache_s']:.1f} s with ({cold['cache_entries']} entries), "
+                  f"ratio {cold['ratio_without_over_with']:.2f}")
+    for name, check in checks.items():
+        console.print(f"{name}: {check['value']:.2f} (target {check['target']}) "
+                      f"{'met' if check['met'] else 'NOT met'}")
+    console.print(f"load average before {load_before}, after {result['load_average_after']}")
+
+
+if __name__ == "__main__":
+    main()

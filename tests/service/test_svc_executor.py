@@ -1,0 +1,158 @@
+"""The planner executor: merging of concurrent proposal requests, the bounded wait, the
+persistent compilation cache."""
+
+from __future__ import annotations
+
+import threading
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from agents.base import PlanningBudget, Proposal, ProposalRequest
+from agents.baselines.gp_agents import GPExpectedImprovement, GPThompson
+from agents.baselines.random import RandomAgent
+from agents.space import DesignSpace
+from service import executor
+
+BOX = DesignSpace.build(
+    [{"name": f"x{i}", "type": "continuous", "low": 0.0, "high": 1.0} for i in range(2)]
+)
+POOL = DesignSpace.build(
+    BOX.parameters,
+    [{"x0": float(a), "x1": float(b)} for a, b in np.random.default_rng(3).uniform(size=(40, 2))],
+)
+
+
+def _request(agent, space, n: int, seed: int, count: int = 1) -> ProposalRequest:
+    rng = np.random.default_rng(seed)
+    belief = agent.init_belief(space, seed)
+    points = (
+        space.pool[rng.choice(len(space.pool), n, replace=False)]
+        if space.is_pool
+        else (rng.uniform(size=(n, space.frame_dim)))
+    )
+    for x in points:
+        belief = agent.update(space, belief, x, float(-np.sum((x - 0.3) ** 2)))
+    pending = np.zeros((0, space.frame_dim))
+    excluded = np.zeros(len(space.pool), bool) if space.is_pool else None
+    return ProposalRequest(
+        space, belief, pending, count, PlanningBudget(), executor.planning_key(seed, n), excluded
+    )
+
+
+def _submit_together(merger: executor.Merger, agent, requests) -> list[Proposal]:
+    results: list[Proposal | None] = [None] * len(requests)
+
+    def one(i: int) -> None:
+        results[i] = merger.submit(agent, requests[i])
+
+    threads = [threading.Thread(target=one, args=(i,)) for i in range(len(requests))]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    return results
+
+
+@pytest.mark.parametrize(
+    ("agent", "space", "count"),
+    [
+        (GPExpectedImprovement(), BOX, 1),
+        (GPExpectedImprovement(), BOX, 2),
+        (GPExpectedImprovement(), POOL, 1),
+        (GPThompson(), BOX, 1),
+    ],
+    ids=["ei-box", "ei-box-count2", "ei-pool", "thompson-box"],
+)
+def test_merged_proposals_equal_separate_ones(agent, space, count):
+    requests = [_request(agent, space, 6, seed, count) for seed in range(4)]
+    # the wait is long and the batch size exact, so all four land in one batch
+    merger = executor.Merger(max_wait_s=120.0, max_batch=len(requests))
+    merged = _submit_together(merger, agent, requests)
+    assert [len(b.requests) for b in merger.served] == [len(requests)]
+    for request, proposal in zip(requests, merged, strict=True):
+        alone = agent.propose(*request)
+        np.testing.assert_array_equal(proposal.points, alone.points)
+        if space.is_pool:
+            np.testing.assert_array_equal(proposal.candidate_index, alone.candidate_index)
+    assert not np.array_equal(merged[0].points, merged[1].points)  # distinct campaigns
+
+
+def test_requests_of_different_shapes_are_not_merged():
+    agent = GPExpectedImprovement()
+    small, large = _request(agent, BOX, 5, 0), _request(agent, BOX, 9, 1)
+    assert executor.shape_key(agent, small) != executor.shape_key(agent, large)
+    merger = executor.Merger(max_wait_s=0.2, max_batch=2)
+    _submit_together(merger, agent, [small, large])
+    assert sorted(len(b.requests) for b in merger.served) == [1, 1]
+
+
+def test_a_full_batch_is_served_without_waiting_out_the_bound():
+    agent = RandomAgent()
+    requests = [_request(agent, BOX, 3, seed) for seed in range(3)]
+    merger = executor.Merger(max_wait_s=3600.0, max_batch=3)
+    _submit_together(merger, agent, requests)  # would hang for an hour if the size were ignored
+    assert [len(b.requests) for b in merger.served] == [3]
+
+
+@pytest.mark.parametrize("max_batch", [1, 8])
+def test_a_lone_request_waits_at_most_the_bound(max_batch):
+    agent = RandomAgent()
+    merger = executor.Merger(max_wait_s=0.02, max_batch=max_batch)
+    proposal = merger.submit(agent, _request(agent, BOX, 3, 0))
+    assert proposal.points.shape == (1, 2)
+    (batch,) = merger.served
+    assert len(batch.requests) == 1 and batch.closed
+    if max_batch == 1:
+        assert batch.requested_waits == []  # already full: no wait at all
+    waits = batch.requested_waits
+    assert all(0 < w <= merger.max_wait_s for w in waits)
+    assert waits == sorted(waits, reverse=True)  # each wait runs to the same deadline
+
+
+def test_a_failing_request_fails_alone():
+    agent = GPExpectedImprovement()
+    good = _request(agent, POOL, 6, 0)
+    one_left = good._replace(key=executor.planning_key(1, 6), excluded=np.arange(40) > 0)
+    nothing_left = good._replace(excluded=np.ones(40, bool))
+    merger = executor.Merger(max_wait_s=120.0, max_batch=3)
+    results: dict[int, object] = {}
+
+    def one(i, request):
+        try:
+            results[i] = merger.submit(agent, request)
+        except ValueError as err:
+            results[i] = err
+
+    threads = [
+        threading.Thread(target=one, args=item)
+        for item in enumerate([good, one_left, nothing_left])
+    ]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert isinstance(results[0], Proposal) and isinstance(results[1], Proposal)
+    assert results[1].candidate_index.tolist() == [0]
+    assert isinstance(results[2], ValueError)
+
+
+def test_the_compilation_cache_directory_gets_populated(tmp_path):
+    from jax.experimental.compilation_cache import compilation_cache
+
+    cache = tmp_path / "jax-cache"
+    executor.configure_compilation_cache(cache)
+    try:
+        width = int(np.random.default_rng().integers(1000, 2000))  # a program no test compiled
+        jax.jit(lambda v: jnp.sin(v) * 2.0)(jnp.ones(width)).block_until_ready()
+        assert any(cache.iterdir())
+    finally:  # later tests must not write into a deleted temporary folder
+        compilation_cache.reset_cache()
+        jax.config.update("jax_compilation_cache_dir", None)
+
+
+def test_only_agents_with_their_own_propose_many_are_merged():
+    assert executor.merges(GPExpectedImprovement()) and executor.merges(GPThompson())
+    assert not executor.merges(RandomAgent())  # its default loop would only serialise
