@@ -7,7 +7,9 @@ gives the belief ``N(z_t, Lambda_t^{-1})`` with
 
     Lambda_t = sum_i J_i J_i^T,   J_i = d f(x_i; phi) / d phi at phi = phi_t   ([m, n]),
 
-computed here with forward-mode Jacobians (``jax.jacfwd``: n is small, one pass per input).
+computed with whichever automatic-differentiation mode needs fewer passes per input:
+forward mode (``jax.jacfwd``, n JVPs) when the state is no larger than the features, else
+reverse mode (``jax.jacrev``, m VJPs; the ``rl2`` agent's S5 state has n = 256, m = 32).
 Two factorisations of the source (App. 2.A.2) are offered:
 
 - ``stationary``: the last ``window`` inputs re-linearised at the current ``phi_t`` plus a
@@ -57,7 +59,9 @@ def init(window: int, input_dim: int, features: int, prior_precision: float) -> 
 
 def jacobians(readout: Readout, phi: jax.Array, inputs: jax.Array) -> jax.Array:
     """``d f(x_i; phi) / d phi`` at ``phi`` for every row of ``inputs`` [k, d] -> [k, m, n]."""
-    return jax.vmap(jax.jacfwd(readout), in_axes=(None, 0))(phi, inputs)
+    features = jax.eval_shape(readout, phi, inputs[0]).shape[0]
+    jacobian = jax.jacfwd if phi.shape[0] <= features else jax.jacrev
+    return jax.vmap(jacobian(readout), in_axes=(None, 0))(phi, inputs)
 
 
 def outer_sum(jac: jax.Array, mask: jax.Array) -> jax.Array:

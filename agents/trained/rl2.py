@@ -1,8 +1,12 @@
 """The hosted ``rl2`` agent: a recurrent-PPO policy with a post-hoc Laplace belief.
 
 - ``init_belief`` is the initial carry after the empty first input; ``update`` is one
-  sequence-model step (``BeliefPlanning.absorb``, the same hyper-state VariBAsED keeps) plus
-  one Laplace precision update (``agents.belief.laplace``, Markov "sum Sigma" by default).
+  jit-compiled call with fixed shapes, from the belief's arrays to the next belief's: one
+  sequence-model step (``BeliefPlanning.absorb``, the same hyper-state VariBAsED keeps), the
+  predictive NLL of the outcome (for the OOD score) and one Laplace precision update
+  (``agents.belief.laplace``; by default Markov "sum Sigma" with window 1: one Jacobian, of
+  the newest input, in reverse mode, 32 VJPs). The network parameters are bound into the
+  compiled functions at construction, so a call passes only the belief.
 - ``propose`` samples the tanh-Gaussian policy, projected onto the design space. Pending
   experiments and earlier items of a batch are fantasised first with the outcome decoder's
   predictive mean (a "believer" fill). Over a finite pool, the unused candidates are drawn
@@ -21,6 +25,7 @@ the agent is told to assume (``prior``), as for ``varibased``.
 from __future__ import annotations
 
 import json
+from functools import partial
 from pathlib import Path
 from typing import Literal, NamedTuple
 
@@ -45,6 +50,7 @@ from agents.training.rl2 import CHECKPOINT_DIR, Campaigns, load_checkpoint, roll
 from agents.training.tasks import Features, Group, TaskFamily, feature_vector
 
 CHECKPOINT = CHECKPOINT_DIR / "rl2.msgpack"
+BELIEF_LAYOUT = "b2"  # b2: fixed-size NLL ring buffer
 _EDGE = 1e-3  # pool candidates on the box faces are scored just inside them
 OOD_WINDOW = 5  # observations the OOD score averages over
 
@@ -67,6 +73,15 @@ class _CarryCodec:
         return self._unravel(phi)
 
 
+class RL2State(NamedTuple):
+    """What a belief holds, as arrays of fixed shapes."""
+
+    hyper: HyperState  # sequence-model carry, VRNN belief head and task features
+    laplace: laplace.LaplaceState
+    previous: laplace.GaussianBelief  # the Laplace belief before the latest observation
+    nll: jax.Array  # [ood_window] predictive NLLs, observation t (0-based) in slot t % window
+
+
 class RL2Agent(Agent):
     id = "rl2"
     description = "RL² baseline: S5 policy trained with recurrent PPO, post-hoc Laplace belief"
@@ -87,7 +102,8 @@ class RL2Agent(Agent):
         self.planning = BeliefPlanning(self.net, self.family)
         self.prior = prior or self.family.groups[0].prior
         self.ood = self.card.get("ood_statistics")  # None until ``calibrate`` has run
-        self.version = self.card["date"]
+        # The belief layout is part of the version: a snapshot of another layout is replayed.
+        self.version = f"{self.card['date']}+{BELIEF_LAYOUT}"
         self.variant, self.window, self.prior_precision = (
             laplace_variant,
             laplace_window,
@@ -98,13 +114,15 @@ class RL2Agent(Agent):
         self._codec = _CarryCodec(template)
         self._carry_structure = jax.tree.structure(template)
         self._input_dim = self.family.action_dim + 1 + self.family.state_dim
-        self._initial = jax.jit(self.planning.initial, static_argnums=1)
-        self._update = jax.jit(self._update_fn)
-        self._act = jax.jit(self._act_fn)
-        self._fantasise = jax.jit(self._fantasise_fn)
-        self._pool_scores = jax.jit(self._pool_scores_fn)
-        self._moments = jax.jit(self._moments_fn)
-        self._diagnostics = jax.jit(self._diagnostics_fn)
+        # Parameters bound as constants: passing their 164 leaves costs about 0.1 ms a call,
+        # a tenth of the update's budget.
+        self._initial = jax.jit(partial(self._initial_fn, self.params), static_argnums=0)
+        self._update = jax.jit(partial(self._update_belief_fn, self.params))
+        self._hyper = jax.jit(lambda belief: self._unpack(belief).hyper)
+        self._act = jax.jit(partial(self._act_fn, self.params))
+        self._fantasise = jax.jit(partial(self._fantasise_fn, self.params))
+        self._pool_scores = jax.jit(partial(self._pool_scores_fn, self.params))
+        self._summary = jax.jit(partial(self._summary_fn, self.params))
 
     def unsupported_reason(self, space: DesignSpace) -> str | None:
         if any(p.type == "categorical" for p in space.parameters):
@@ -138,24 +156,27 @@ class RL2Agent(Agent):
 
         return readout
 
-    # --- belief <-> arrays --------------------------------------------------------------
-    def _to_belief(self, hyper: HyperState, lap: laplace.LaplaceState, extra: dict) -> Belief:
-        belief = {f"carry_{i}": np.asarray(c) for i, c in enumerate(jax.tree.leaves(hyper.carry))}
-        belief.update(
-            mean=np.asarray(hyper.belief.mean),
-            log_std=np.asarray(hyper.belief.log_std),
-            t=np.asarray(hyper.features.t),
-            best=np.asarray(hyper.features.best),
-            best_found=np.asarray(hyper.features.best_found),
-            mask=np.asarray(hyper.features.mask),
-            laplace_inputs=np.asarray(lap.inputs),
-            laplace_count=np.asarray(lap.count),
-            precision=np.asarray(lap.precision),
-            **extra,
-        )
-        return belief
+    # --- belief <-> arrays (pure: used inside the compiled functions) -------------------
+    @staticmethod
+    def _pack(state: RL2State) -> dict[str, jax.Array]:
+        hyper, lap = state.hyper, state.laplace
+        belief = {f"carry_{i}": c for i, c in enumerate(jax.tree.leaves(hyper.carry))}
+        return belief | {
+            "mean": hyper.belief.mean,
+            "log_std": hyper.belief.log_std,
+            "t": hyper.features.t,
+            "best": hyper.features.best,
+            "best_found": hyper.features.best_found,
+            "mask": hyper.features.mask,
+            "laplace_inputs": lap.inputs,
+            "laplace_count": lap.count,
+            "precision": lap.precision,
+            "previous_mean": state.previous.mean,
+            "previous_precision": state.previous.precision,
+            "nll": state.nll,
+        }
 
-    def _hyper(self, belief: Belief) -> HyperState:
+    def _unpack(self, belief: Belief) -> RL2State:
         structure = self._carry_structure
         leaves = [jnp.asarray(belief[f"carry_{i}"]) for i in range(structure.num_leaves)]
         features = Features(
@@ -165,15 +186,24 @@ class RL2Agent(Agent):
             jnp.asarray(belief["mask"], jnp.float32),
         )
         gaussian = Gaussian(jnp.asarray(belief["mean"]), jnp.asarray(belief["log_std"]))
-        return HyperState(jax.tree.unflatten(structure, leaves), gaussian, features)
-
-    @staticmethod
-    def _laplace(belief: Belief) -> laplace.LaplaceState:
-        return laplace.LaplaceState(
+        hyper = HyperState(jax.tree.unflatten(structure, leaves), gaussian, features)
+        lap = laplace.LaplaceState(
             jnp.asarray(belief["laplace_inputs"]),
-            jnp.asarray(belief["laplace_count"]),
+            jnp.asarray(belief["laplace_count"], jnp.int32),
             jnp.asarray(belief["precision"]),
         )
+        previous = laplace.GaussianBelief(
+            jnp.asarray(belief["previous_mean"]), jnp.asarray(belief["previous_precision"])
+        )
+        return RL2State(hyper, lap, previous, jnp.asarray(belief["nll"], jnp.float32))
+
+    def _initial_fn(self, params, group: Group, best_found) -> dict[str, jax.Array]:
+        hyper = self.planning.initial(params, group, best_found)
+        lap = laplace.init(
+            self.window, self._input_dim, self.net.config.latent_dim, self.prior_precision
+        )
+        previous = laplace.GaussianBelief(hyper.belief.mean, lap.precision)
+        return self._pack(RL2State(hyper, lap, previous, jnp.zeros((self.ood_window,))))
 
     def init_belief(
         self,
@@ -182,19 +212,11 @@ class RL2Agent(Agent):
         reward: Literal["best_found", "cumulative"] = "best_found",
     ) -> Belief:
         best_found = float(reward == "best_found" and "best_found" in self.family.reward_modes)
-        hyper = self._initial(self.params, self.group(space), best_found)
-        lap = laplace.init(
-            self.window, self._input_dim, self.net.config.latent_dim, self.prior_precision
-        )
-        extra = {
-            "previous_mean": np.asarray(hyper.belief.mean),
-            "previous_precision": np.asarray(lap.precision),
-            "nll": np.zeros((0,), np.float32),
-        }
-        return self._to_belief(hyper, lap, extra)
+        return jax.device_get(self._initial(self.group(space), jnp.float32(best_found)))
 
     # --- update -------------------------------------------------------------------------
-    def _update_fn(self, params, hyper: HyperState, lap, action_vec, outcome, key):
+    def _absorb_fn(self, params, hyper: HyperState, lap, action_vec, outcome, key):
+        """One observation: (next hyper-state, next Laplace state, its predictive NLL)."""
         nll = -self.planning.predictive_log_prob(params, key, hyper, action_vec, outcome)
         new = self.planning.absorb(params, hyper, action_vec, outcome)
         state = feature_vector(new.features, self.family.horizon)
@@ -203,20 +225,21 @@ class RL2Agent(Agent):
         lap = laplace.update(self._readout(params), lap, phi, u, self.variant)
         return new, lap, nll
 
-    def update(self, space: DesignSpace, belief: Belief, x: np.ndarray, y: float) -> Belief:
-        hyper = self._hyper(belief)
-        g = self.group(space)
-        outcome = jnp.float32((float(y) - g.outcome_mean) / g.outcome_std)
-        key = jax.random.key(int(belief["t"]))
-        new, lap, nll = self._update(
-            self.params, hyper, self._laplace(belief), self.action_vector(space, x), outcome, key
+    def _update_belief_fn(self, params, belief: Belief, action_vec, outcome):
+        state = self._unpack(belief)
+        t = state.hyper.features.t
+        # The NLL's latent samples are keyed by the step: a replay draws the same ones.
+        hyper, lap, nll = self._absorb_fn(
+            params, state.hyper, state.laplace, action_vec, outcome, jax.random.key(t)
         )
-        extra = {
-            "previous_mean": np.asarray(belief["mean"]),
-            "previous_precision": np.asarray(belief["precision"]),
-            "nll": np.append(belief["nll"], float(nll))[-self.ood_window :],
-        }
-        return self._to_belief(new, lap, extra)
+        previous = laplace.GaussianBelief(state.hyper.belief.mean, state.laplace.precision)
+        nll_buffer = state.nll.at[t % self.ood_window].set(nll)
+        return self._pack(RL2State(hyper, lap, previous, nll_buffer))
+
+    def update(self, space: DesignSpace, belief: Belief, x: np.ndarray, y: float) -> Belief:
+        g = self.group(space)
+        outcome = np.float32((float(y) - g.outcome_mean) / g.outcome_std)
+        return jax.device_get(self._update(belief, self.action_vector(space, x), outcome))
 
     # --- propose ------------------------------------------------------------------------
     def _act_fn(self, params, hyper: HyperState, key):
@@ -249,16 +272,16 @@ class RL2Agent(Agent):
         fantasy_key, act_key = jax.random.split(key)
         pending = self.action_vector(space, np.asarray(pending).reshape(-1, space.frame_dim))
         for x, k in zip(pending, jax.random.split(fantasy_key, len(pending)), strict=True):
-            hyper = self._fantasise(self.params, hyper, jnp.asarray(x), k)
+            hyper = self._fantasise(hyper, jnp.asarray(x), k)
         if space.is_pool:
             return self._propose_pool(space, hyper, count, act_key, excluded)
         points = []
         for k in jax.random.split(act_key, count):
             choose_key, fantasy = jax.random.split(k)
-            action = np.asarray(self._act(self.params, hyper, choose_key))
+            action = np.asarray(self._act(hyper, choose_key))
             points.append(space.project(action[: space.frame_dim]))
             chosen = jnp.asarray(self.action_vector(space, points[-1]))
-            hyper = self._fantasise(self.params, hyper, chosen, fantasy)
+            hyper = self._fantasise(hyper, chosen, fantasy)
         return Proposal(np.stack(points))
 
     def _propose_pool(self, space, hyper, count, key, excluded) -> Proposal:
@@ -269,53 +292,47 @@ class RL2Agent(Agent):
         chosen = []
         for k in jax.random.split(key, count):
             choose_key, fantasy = jax.random.split(k)
-            scores = self._pool_scores(self.params, hyper, pool, free, choose_key)
+            scores = self._pool_scores(hyper, pool, free, choose_key)
             index = int(np.argmax(scores))
             chosen.append(index)
             free = free.copy()
             free[index] = False
-            hyper = self._fantasise(self.params, hyper, jnp.asarray(pool[index]), fantasy)
+            hyper = self._fantasise(hyper, jnp.asarray(pool[index]), fantasy)
         index = np.asarray(chosen)
         return Proposal(space.pool[index], index)
 
     # --- summaries ----------------------------------------------------------------------
-    def _moments_fn(self, params, hyper, actions, key):
+    def _summary_fn(self, params, belief: Belief, actions, key):
+        """Predictive moments at ``actions`` [Q, action_dim], Laplace entropy and KL."""
+        state = self._unpack(belief)
         keys = jax.random.split(key, actions.shape[0])
         moments = jax.vmap(self.planning.predictive_moments, (None, 0, None, 0))
-        return moments(params, keys, hyper, actions)
-
-    @staticmethod
-    def _diagnostics_fn(current: laplace.GaussianBelief, previous: laplace.GaussianBelief):
-        return laplace.entropy(current), laplace.kl_divergence(current, previous)
+        mean, std = moments(params, keys, state.hyper, actions)
+        current = laplace.GaussianBelief(state.hyper.belief.mean, state.laplace.precision)
+        return mean, std, laplace.entropy(current), laplace.kl_divergence(current, state.previous)
 
     def summarize(self, space: DesignSpace, belief: Belief, query: np.ndarray) -> BeliefSummary:
-        hyper = self._hyper(belief)
         query = np.asarray(query, np.float32).reshape(-1, space.frame_dim)
-        actions = jnp.asarray(self.action_vector(space, query))
-        mean, std = self._moments(self.params, hyper, actions, jax.random.key(0))
+        mean, std, entropy, kl = jax.device_get(
+            self._summary(belief, self.action_vector(space, query), jax.random.key(0))
+        )
         g = self.group(space)
-        current = laplace.GaussianBelief(
-            jnp.asarray(belief["mean"]), jnp.asarray(belief["precision"])
-        )
-        previous = laplace.GaussianBelief(
-            jnp.asarray(belief["previous_mean"]), jnp.asarray(belief["previous_precision"])
-        )
-        entropy, kl = self._diagnostics(current, previous)
         step = int(belief["t"])
         return BeliefSummary(
             step=step,
             entropy=float(entropy),
             consecutive_kl=float(kl) if step else 0.0,
             ood_score=self.ood_score(belief),
-            mean=(np.asarray(mean) * g.outcome_std + g.outcome_mean).astype(float),
-            std=(np.asarray(std) * g.outcome_std).astype(float),
+            mean=(mean * g.outcome_std + g.outcome_mean).astype(float),
+            std=(std * g.outcome_std).astype(float),
         )
 
     def ood_score(self, belief: Belief) -> float:
         """Recent predictive surprise, standardised against in-prior campaigns at that step."""
-        recent = np.asarray(belief["nll"])
-        if recent.size == 0 or self.ood is None:
+        seen = min(int(belief["t"]), self.ood_window)
+        if seen == 0 or self.ood is None:
             return 0.0
+        recent = np.asarray(belief["nll"])[:seen]  # slot order is irrelevant to the mean
         step = min(int(belief["t"]), len(self.ood["mean"])) - 1
         return float((recent.mean() - self.ood["mean"][step]) / self.ood["std"][step])
 
@@ -355,7 +372,7 @@ def trace_campaigns(
         agent.window, agent._input_dim, agent.net.config.latent_dim, agent.prior_precision
     )
     lap = jax.tree.map(lambda x: jnp.broadcast_to(x, (traj.reward.shape[0], *x.shape)), lap)
-    update = jax.vmap(agent._update_fn, (None, 0, 0, 0, 0, 0))
+    update = jax.vmap(agent._absorb_fn, (None, 0, 0, 0, 0, 0))
 
     def one_step(loop, inputs):
         hyper, lap = loop

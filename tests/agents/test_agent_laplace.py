@@ -11,12 +11,12 @@ STATE, INPUT, FEATURES = 6, 3, 4
 update = jax.jit(laplace.update, static_argnums=(0, 4))  # (readout, variant) are static
 
 
-def _readout(seed: int = 0):
+def _readout(seed: int = 0, features: int = FEATURES):
     """A small tanh cell with a linear feature projection: z = W tanh(A phi + B x)."""
     ka, kb, kw = jax.random.split(jax.random.key(seed), 3)
     a = jax.random.normal(ka, (STATE, STATE)) / np.sqrt(STATE)
     b = jax.random.normal(kb, (STATE, INPUT))
-    w = jax.random.normal(kw, (FEATURES, STATE)) / np.sqrt(STATE)
+    w = jax.random.normal(kw, (features, STATE)) / np.sqrt(STATE)
     return lambda phi, x: w @ jnp.tanh(a @ phi + b @ x)
 
 
@@ -29,13 +29,14 @@ def _finite_difference_jacobian(f, phi, x, eps=1e-3):
     return np.stack(columns, axis=-1)  # [m, n]
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_precision_matches_finite_difference_jacobians(seed):
-    readout = _readout(seed)
+# Fewer features than state dimensions: reverse mode; more: forward mode.
+@pytest.mark.parametrize(("seed", "features"), [(0, FEATURES), (1, FEATURES), (2, 2 * STATE)])
+def test_precision_matches_finite_difference_jacobians(seed, features):
+    readout = _readout(seed, features)
     key_phi, key_x = jax.random.split(jax.random.key(100 + seed))
     phi = jax.random.normal(key_phi, (STATE,))
     inputs = jax.random.normal(key_x, (5, INPUT))
-    state = laplace.init(window=5, input_dim=INPUT, features=FEATURES, prior_precision=1.0)
+    state = laplace.init(window=5, input_dim=INPUT, features=features, prior_precision=1.0)
     for x in inputs:
         state = update(readout, state, phi, x, "stationary", 0.0)
     expected = sum(

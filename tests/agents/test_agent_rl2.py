@@ -183,6 +183,56 @@ def test_hosted_agent_update_summarize_propose(trained):
     np.testing.assert_array_equal(proposal.points, again.points)
 
 
+def test_hosted_agent_replay_rebuilds_the_identical_belief(trained):
+    """The service replays the observation log to rebuild a belief, and continues from
+    snapshots (npz round trips): every path must give the same arrays, bit for bit."""
+    agent = RL2Agent(trained[0])
+    space = _space(2)
+    rng = np.random.default_rng(3)
+    log = [(rng.uniform(size=2), float(rng.normal())) for _ in range(agent.ood_window + 2)]
+
+    def replay(through_snapshots: bool):
+        belief = agent.init_belief(space, seed=0)
+        for x, y in log:
+            belief = agent.update(space, belief, x, y)
+            if through_snapshots:
+                belief = loads_belief(dumps_belief(belief))
+        return belief
+
+    first, again, restored = replay(False), replay(False), replay(True)
+    assert set(first) == set(restored)
+    for name in first:
+        np.testing.assert_array_equal(first[name], again[name], err_msg=name)
+        np.testing.assert_array_equal(first[name], restored[name], err_msg=name)
+        assert first[name].dtype == restored[name].dtype
+
+
+def test_hosted_agent_ood_score_averages_the_recent_predictive_nll(trained):
+    """``nll`` keeps the last ``ood_window`` NLLs of y_t under the belief before y_t."""
+    agent = RL2Agent(trained[0])
+    space = _space(1)
+    g = agent.group(space)
+    belief = agent.init_belief(space, seed=0)
+    rng = np.random.default_rng(4)
+    nlls = []
+    for t in range(agent.ood_window + 1):  # one more than fits: the oldest is overwritten
+        x, y = rng.uniform(size=1), float(rng.normal())
+        outcome = jnp.float32((y - g.outcome_mean) / g.outcome_std)
+        action = jnp.asarray(agent.action_vector(space, x))
+        log_prob = agent.planning.predictive_log_prob(
+            agent.params, jax.random.key(t), agent._hyper(belief), action, outcome
+        )
+        nlls.append(-float(log_prob))
+        belief = agent.update(space, belief, x, y)
+        recent = nlls[-agent.ood_window :]
+        np.testing.assert_allclose(
+            np.sort(belief["nll"][: len(recent)]), np.sort(recent), rtol=1e-5, atol=1e-5
+        )
+        step = t + 1
+        expected = (np.mean(recent) - agent.ood["mean"][step - 1]) / agent.ood["std"][step - 1]
+        assert agent.ood_score(belief) == pytest.approx(expected, rel=1e-4, abs=1e-4)
+
+
 def test_hosted_agent_pool_proposals_are_distinct_and_unused(trained):
     path, _, _ = trained
     agent = RL2Agent(path)
