@@ -284,7 +284,7 @@ def history(
 def absorb(setup: Setup, belief: Belief, parameters: dict[str, Any], value: float) -> Belief:
     """One logged observation into the belief; ingestion and replay both go through here."""
     x = setup.space.encode(parameters)
-    return setup.agent.update(setup.space, belief, x, setup.objective.to_frame(value))
+    return executor.run(setup.agent.update, setup.space, belief, x, setup.objective.to_frame(value))
 
 
 def _log(session: Session, campaign_id: str) -> Sequence[Observation]:
@@ -295,7 +295,7 @@ def _log(session: Session, campaign_id: str) -> Sequence[Observation]:
 
 def initial_belief(setup: Setup, campaign: Campaign) -> Belief:
     """The agent's prior belief, told the campaign's budget and reward mode."""
-    belief = setup.agent.init_belief(setup.space, campaign.seed)
+    belief = executor.run(setup.agent.init_belief, setup.space, campaign.seed)
     return configure_belief(belief, campaign.budget, campaign.reward)[0]
 
 
@@ -333,7 +333,7 @@ def save_belief(
 
 
 def diagnostics(setup: Setup, belief: Belief, at: np.ndarray) -> Diagnostics:
-    summary = setup.agent.summarize(setup.space, belief, at[None])
+    summary = executor.run(setup.agent.summarize, setup.space, belief, at[None])
     return Diagnostics(
         step=summary.step,
         entropy=float(summary.entropy),
@@ -356,7 +356,7 @@ def belief(
         if at
         else (np.zeros((0, space.frame_dim)))
     )
-    summary = setup.agent.summarize(space, current, query)
+    summary = executor.run(setup.agent.summarize, space, current, query)
     predictions = [
         {"parameters": p, "mean": setup.objective.from_frame(float(m)), "std": float(s)}
         for p, m, s in zip(at, np.asarray(summary.mean), np.asarray(summary.std), strict=True)

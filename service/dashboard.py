@@ -12,7 +12,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from agents.space import DesignSpace
-from service import campaigns
+from service import campaigns, executor
 from service.db import Database
 from service.schemas import MAX_LIMIT
 from service.security import Principal
@@ -116,7 +116,7 @@ def predictive_plot(setup: campaigns.Setup, belief, through: dict[str, Any]) -> 
     padded = np.concatenate(
         [np.pad(c.frames, ((0, points - len(c.frames)), (0, 0)), mode="edge") for c in cuts]
     )
-    summary = setup.agent.summarize(setup.space, belief, padded)
+    summary = executor.run(setup.agent.summarize, setup.space, belief, padded)
     means = np.asarray(summary.mean, dtype=float).reshape(len(cuts), points)
     stds = np.asarray(summary.std, dtype=float).reshape(len(cuts), points)
     columns, rows = min(len(cuts), 3), -(-len(cuts) // 3)

@@ -1,24 +1,38 @@
-"""The planner executor: the one place the service calls an agent's planner.
+"""The planner executor: the one place the service runs an agent's computations.
 
-It keeps compiled planners warm three ways:
+Every agent call of the process (proposals, belief updates, summaries) runs on one planner
+thread, fed by a queue:
+- jaxlib's CPU kernels for batched Cholesky factors and triangular solves split their batch
+  over XLA's intra-op thread pool and block a pool thread until the pieces are done; two
+  such calls started from different Python threads can take every pool thread and wait on
+  each other for ever (seen as a hung server with 32 merged GP proposals on 2 cores). One
+  thread for all XLA work rules that out, and on a machine of a few cores costs little:
+  the programs are small and the request threads' Python holds the GIL anyway;
+- merging: with ``merge`` on, the planner thread takes a proposal together with every
+  queued one for the same agent and shape key (``shape_key``), waits at most ``max_wait_s``
+  for more (less once ``max_batch`` have joined), and serves them with one
+  ``agent.propose_many`` call, which vmaps where the agent supports it. Under load the
+  queue fills while a batch is planned, so batches form without waiting.
+
+It keeps compiled planners warm two more ways:
 - a persistent JAX compilation cache under ``BASIL_DATA_DIR/jax-cache`` (thresholds lowered
   so the small programs of the GP agents are cached too), so a restart loads executables
   from disk instead of recompiling them;
-- a warm-up thread, started with the app, that runs one dummy proposal per hosted agent on
-  typical shapes; ``/readyz`` does not wait for it (a request meanwhile compiles what it
-  needs itself, as it would without warm-up);
-- merging: concurrent requests for the same agent and the same shape key are collected for
-  a bounded wait (``MAX_WAIT_S``, or until ``MAX_BATCH`` requests) and served by one
-  ``agent.propose_many`` call, which vmaps where the agent supports it.
+- a warm-up thread, started with the app, that queues one dummy proposal per hosted agent
+  on typical shapes; the planner thread serves it only when no request waits, and
+  ``/readyz`` does not wait for it.
 """
 
 from __future__ import annotations
 
+import collections
+import functools
 import logging
 import threading
 import time
-from collections.abc import Hashable, Iterable
+from collections.abc import Callable, Hashable, Iterable
 from pathlib import Path
+from typing import Any, TypeVar
 
 import jax
 import numpy as np
@@ -29,9 +43,11 @@ from service import metrics
 
 log = logging.getLogger("basil.executor")
 
-MAX_WAIT_S = 0.005
+MAX_WAIT_S = 0.002
 MAX_BATCH = 32
 WARM_UP_OBSERVATIONS = (4, 12, 24)  # GP data buckets of 8, 16 and 32 rows
+
+T = TypeVar("T")
 
 
 def planning_key(seed: int, version: int) -> jax.Array:
@@ -58,73 +74,156 @@ def shape_key(agent: Agent, request: ProposalRequest) -> Hashable:
 
 def merges(agent: Agent) -> bool:
     """Only agents with their own ``propose_many`` gain from merging; for the others the
-    default loop would only serialise requests that threads can run side by side."""
+    default loop is the same as serving the requests one by one."""
     return type(agent).propose_many is not Agent.propose_many
 
 
-class _Batch:
-    def __init__(self) -> None:
-        self.requests: list[ProposalRequest] = []
-        self.results: list[Proposal | BaseException] = []
-        self.requested_waits: list[float] = []  # timeouts the leader waited with, for tests
-        self.closed = False
+class _Work:
+    """One queued call: a plain function, or a proposal (``agent`` and ``request`` set)."""
+
+    def __init__(
+        self,
+        fn: Callable[[], Any] | None = None,
+        agent: Agent | None = None,
+        request: ProposalRequest | None = None,
+        merge_key: Hashable | None = None,
+        warm_up: bool = False,
+    ):
+        self.fn, self.agent, self.request, self.merge_key = fn, agent, request, merge_key
+        self.warm_up = warm_up  # served only when no request waits, and not in the metrics
+        self.result: Any = None
+        self.error: BaseException | None = None
         self.done = threading.Event()
 
+    def finish(self, result: Any) -> None:
+        if isinstance(result, BaseException):
+            self.error = result
+        else:
+            self.result = result
+        self.done.set()
 
-class Merger:
-    """Collects concurrent requests per shape key. The first request of a batch leads: it
-    waits at most ``max_wait_s`` (less once ``max_batch`` requests have joined), closes the
-    batch and runs it; the others block until their result is in."""
 
-    def __init__(self, max_wait_s: float = MAX_WAIT_S, max_batch: int = MAX_BATCH):
+class PlannerThread:
+    """Runs queued agent calls one at a time, in order, on its own thread (started on first
+    use); with ``merge`` on, same-shape proposals of merging agents are served together.
+    ``served`` keeps the sizes of the last proposal batches, for tests and diagnostics."""
+
+    def __init__(
+        self, merge: bool = False, max_wait_s: float = MAX_WAIT_S, max_batch: int = MAX_BATCH
+    ):
+        self.merge = merge
         self.max_wait_s = max_wait_s
         self.max_batch = max_batch
-        self._open: dict[Hashable, _Batch] = {}
+        self.served: collections.deque[int] = collections.deque(maxlen=64)
+        self._queue: collections.deque[_Work] = collections.deque()
+        self._warm_ups: collections.deque[_Work] = collections.deque()
         self._lock = threading.Condition()
-        self.served: list[_Batch] = []  # the last few batches, for tests and diagnostics
+        self._thread: threading.Thread | None = None
+        self._warm_up: threading.Thread | None = None
+        self._stopping = threading.Event()
 
-    def submit(self, agent: Agent, request: ProposalRequest) -> Proposal:
-        key = shape_key(agent, request)
-        with self._lock:
-            batch = self._open.get(key)
-            leader = batch is None
-            if leader:
-                batch = self._open[key] = _Batch()
-            slot = len(batch.requests)
-            batch.requests.append(request)
-            if len(batch.requests) >= self.max_batch:
-                self._close(key, batch)
-            if leader:
-                deadline = time.monotonic() + self.max_wait_s
-                while not batch.closed:
-                    remaining = deadline - time.monotonic()
-                    if remaining <= 0:
-                        self._close(key, batch)
-                        break
-                    batch.requested_waits.append(remaining)
-                    self._lock.wait(remaining)
-        if leader:
-            batch.results = _run(agent, batch.requests)
-            batch.done.set()
-            with self._lock:
-                self.served = [*self.served[-63:], batch]
+    # --- the request side ---------------------------------------------------------------
+    def call(self, fn: Callable[..., T], *args: Any, warm_up: bool = False) -> T:
+        """``fn(*args)`` on the planner thread; its result or its exception."""
+        return self._submit(_Work(fn=functools.partial(fn, *args), warm_up=warm_up))
+
+    def propose(self, agent: Agent, request: ProposalRequest, warm_up: bool = False) -> Proposal:
+        key = shape_key(agent, request) if self.merge and merges(agent) and not warm_up else None
+        return self._submit(_Work(agent=agent, request=request, merge_key=key, warm_up=warm_up))
+
+    def _submit(self, work: _Work) -> Any:
+        if threading.current_thread() is self._thread:  # a call from inside a call
+            self._serve([work])
         else:
-            batch.done.wait()
-        result = batch.results[slot]
-        if isinstance(result, BaseException):
-            raise result
-        return result
+            with self._lock:
+                if self._thread is None:  # first use, or stopped
+                    self._thread = threading.Thread(
+                        target=self._loop, name="basil-planner", daemon=True
+                    )
+                    self._thread.start()
+                (self._warm_ups if work.warm_up else self._queue).append(work)
+                self._lock.notify_all()
+            work.done.wait()
+        if work.error is not None:
+            raise work.error
+        return work.result
 
-    def _close(self, key: Hashable, batch: _Batch) -> None:
-        batch.closed = True
-        if self._open.get(key) is batch:
-            del self._open[key]
-        self._lock.notify_all()
+    # --- the planner thread -------------------------------------------------------------
+    def _loop(self) -> None:
+        while True:
+            with self._lock:
+                while not (self._queue or self._warm_ups):
+                    if self._stopping.is_set():
+                        self._thread = None  # a later call starts a new one
+                        return
+                    self._lock.wait()
+                batch = self._next_batch() if self._queue else [self._warm_ups.popleft()]
+            self._serve(batch)
+
+    def _next_batch(self) -> list[_Work]:
+        """The oldest queued call, with the queued proposals it can be merged with; called
+        with the lock held (the wait releases it, so requests keep arriving)."""
+        first = self._queue.popleft()
+        if first.merge_key is None:
+            return [first]
+        batch = [first]
+        deadline = time.monotonic() + self.max_wait_s
+        while True:
+            for work in [w for w in self._queue if w.merge_key == first.merge_key]:
+                if len(batch) == self.max_batch:
+                    break
+                self._queue.remove(work)
+                batch.append(work)
+            remaining = deadline - time.monotonic()
+            if len(batch) == self.max_batch or remaining <= 0:
+                return batch
+            self._lock.wait(remaining)
+
+    def _serve(self, batch: list[_Work]) -> None:
+        if batch[0].fn is not None:
+            try:
+                batch[0].finish(batch[0].fn())
+            except BaseException as err:  # handed to the waiting request thread
+                batch[0].finish(err)
+            return
+        agent = batch[0].agent
+        results = _run(agent, [w.request for w in batch], record=not batch[0].warm_up)
+        self.served.append(len(batch))
+        for work, result in zip(batch, results, strict=True):
+            work.finish(result)
+
+    # --- warm-up ------------------------------------------------------------------------
+    def start_warm_up(self, agents: Iterable[Agent]) -> threading.Thread:
+        self._warm_up = threading.Thread(
+            target=self._run_warm_up, args=(list(agents),), name="basil-warm-up", daemon=True
+        )
+        self._warm_up.start()
+        return self._warm_up
+
+    def _run_warm_up(self, agents: list[Agent]) -> None:
+        for agent, request in warm_up_requests(agents, self):
+            if self._stopping.is_set():
+                return
+            try:
+                self.propose(agent, request, warm_up=True)
+            except Exception:
+                log.exception("warm-up of agent %s failed", agent.id)
+
+    def stop(self) -> None:
+        """Ends the warm-up, then the thread once the queue is empty; a later call starts
+        a new thread."""
+        self._stopping.set()
+        if self._warm_up is not None:
+            self._warm_up.join()
+        with self._lock:
+            self._lock.notify_all()
 
 
-def _run(agent: Agent, requests: list[ProposalRequest]) -> list[Proposal | BaseException]:
+def _run(
+    agent: Agent, requests: list[ProposalRequest], record: bool = True
+) -> list[Proposal | BaseException]:
     """One ``propose_many`` call; if it fails, each request alone, so one bad request (an
-    exhausted pool, say) fails only itself."""
+    exhausted pool, say) fails only itself. ``record``: into the planner metrics."""
     start = time.perf_counter()
     try:
         proposals: list[Proposal | BaseException] = list(agent.propose_many(requests))
@@ -137,51 +236,15 @@ def _run(agent: Agent, requests: list[ProposalRequest]) -> list[Proposal | BaseE
                 proposals.append(agent.propose(*request))
             except Exception as single_err:
                 proposals.append(single_err)
-    metrics.observe_plan(agent.id, sum(r.count for r in requests), time.perf_counter() - start)
+    if record:
+        seconds = time.perf_counter() - start
+        metrics.observe_plan(agent.id, sum(r.count for r in requests), seconds)
     return proposals
 
 
-class Executor:
-    """Process-wide planner front end; with ``merge`` off (or an agent that does not merge)
-    it calls ``agent.propose`` directly."""
-
-    def __init__(self, merge: bool = False, merger: Merger | None = None):
-        self.merge = merge
-        self.merger = merger or Merger()
-        self._warm_up: threading.Thread | None = None
-        self._stopping = threading.Event()
-
-    def propose(self, agent: Agent, request: ProposalRequest) -> Proposal:
-        if self.merge and merges(agent):
-            return self.merger.submit(agent, request)
-        start = time.perf_counter()
-        proposal = agent.propose(*request)
-        metrics.observe_plan(agent.id, request.count, time.perf_counter() - start)
-        return proposal
-
-    def start_warm_up(self, agents: Iterable[Agent]) -> threading.Thread:
-        self._warm_up = threading.Thread(
-            target=self._run_warm_up, args=(list(agents),), name="basil-warm-up", daemon=True
-        )
-        self._warm_up.start()
-        return self._warm_up
-
-    def _run_warm_up(self, agents: list[Agent]) -> None:
-        for agent, request in warm_up_requests(agents):
-            if self._stopping.is_set():
-                return
-            try:
-                self.propose(agent, request)
-            except Exception:
-                log.exception("warm-up of agent %s failed", agent.id)
-
-    def stop(self) -> None:
-        self._stopping.set()
-        if self._warm_up is not None:
-            self._warm_up.join()
-
-
-def warm_up_requests(agents: Iterable[Agent]) -> Iterable[tuple[Agent, ProposalRequest]]:
+def warm_up_requests(
+    agents: Iterable[Agent], planner: PlannerThread
+) -> Iterable[tuple[Agent, ProposalRequest]]:
     """One single proposal per agent and typical shape: a 2-D box campaign holding 4, 12
     and 24 observations of a smooth function, nothing pending. (Merged batches of other
     sizes compile on first use and are then kept by the persistent cache.)"""
@@ -193,12 +256,16 @@ def warm_up_requests(agents: Iterable[Agent]) -> Iterable[tuple[Agent, ProposalR
         if agent.unsupported_reason(space) is not None:
             continue
         for n in WARM_UP_OBSERVATIONS:
-            belief = agent.init_belief(space, 0)
+            belief = planner.call(agent.init_belief, space, 0, warm_up=True)
             for x in rng.uniform(size=(n, space.frame_dim)):
-                belief = agent.update(space, belief, x, float(-np.sum((x - 0.3) ** 2)))
+                y = float(-np.sum((x - 0.3) ** 2))
+                belief = planner.call(agent.update, space, belief, x, y, warm_up=True)
             pending = np.zeros((0, space.frame_dim))
-            yield agent, ProposalRequest(
-                space, belief, pending, 1, PlanningBudget(), planning_key(0, n), None
+            yield (
+                agent,
+                ProposalRequest(
+                    space, belief, pending, 1, PlanningBudget(), planning_key(0, n), None
+                ),
             )
 
 
@@ -214,20 +281,27 @@ def configure_compilation_cache(directory: Path) -> None:
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
-_executor = Executor()
+_planner = PlannerThread()
 
 
-def start(cache_dir: Path, merge: bool, warm_up: Iterable[Agent] = ()) -> Executor:
-    """Called from the app lifespan: cache, merging, and warm-up of the ``warm_up`` agents."""
-    global _executor
+def start(cache_dir: Path, merge: bool, warm_up: Iterable[Agent] = ()) -> PlannerThread:
+    """Called from the app lifespan: cache, merging, and warm-up of the ``warm_up`` agents.
+    Calls still queued on the previous planner thread are served by it."""
+    global _planner
     configure_compilation_cache(cache_dir)
-    _executor = Executor(merge)
-    _executor.start_warm_up(warm_up)
-    return _executor
+    _planner = PlannerThread(merge)
+    _planner.start_warm_up(warm_up)
+    return _planner
 
 
 def stop() -> None:
-    _executor.stop()
+    _planner.stop()
+
+
+def run(fn: Callable[..., T], *args: Any) -> T:
+    """``fn(*args)`` on the planner thread: every agent computation outside ``plan``
+    (belief updates, summaries) goes through here."""
+    return _planner.call(fn, *args)
 
 
 def plan(
@@ -243,7 +317,7 @@ def plan(
     """``count`` experiments planned around ``pending`` [P, frame_dim]; for a pool,
     ``excluded`` [N] marks measured and pending candidates."""
     request = ProposalRequest(space, belief, pending, count, budget, key, excluded)
-    proposal = _executor.propose(agent, request)
+    proposal = _planner.propose(agent, request)
     points = np.asarray(proposal.points, dtype=float)
     if points.shape != (count, space.frame_dim):
         raise RuntimeError(f"agent {agent.id} returned points of shape {points.shape}")

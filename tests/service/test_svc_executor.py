@@ -1,5 +1,5 @@
-"""The planner executor: merging of concurrent proposal requests, the bounded wait, the
-persistent compilation cache."""
+"""The planner executor: one thread for all agent calls, merging of concurrent proposal
+requests with a bounded wait, the persistent compilation cache."""
 
 from __future__ import annotations
 
@@ -42,11 +42,11 @@ def _request(agent, space, n: int, seed: int, count: int = 1) -> ProposalRequest
     )
 
 
-def _submit_together(merger: executor.Merger, agent, requests) -> list[Proposal]:
+def _submit_together(planner: executor.PlannerThread, agent, requests) -> list[Proposal]:
     results: list[Proposal | None] = [None] * len(requests)
 
     def one(i: int) -> None:
-        results[i] = merger.submit(agent, requests[i])
+        results[i] = planner.propose(agent, requests[i])
 
     threads = [threading.Thread(target=one, args=(i,)) for i in range(len(requests))]
     for thread in threads:
@@ -69,9 +69,9 @@ def _submit_together(merger: executor.Merger, agent, requests) -> list[Proposal]
 def test_merged_proposals_equal_separate_ones(agent, space, count):
     requests = [_request(agent, space, 6, seed, count) for seed in range(4)]
     # the wait is long and the batch size exact, so all four land in one batch
-    merger = executor.Merger(max_wait_s=120.0, max_batch=len(requests))
-    merged = _submit_together(merger, agent, requests)
-    assert [len(b.requests) for b in merger.served] == [len(requests)]
+    planner = executor.PlannerThread(merge=True, max_wait_s=120.0, max_batch=len(requests))
+    merged = _submit_together(planner, agent, requests)
+    assert list(planner.served) == [len(requests)]
     for request, proposal in zip(requests, merged, strict=True):
         alone = agent.propose(*request)
         np.testing.assert_array_equal(proposal.points, alone.points)
@@ -84,32 +84,34 @@ def test_requests_of_different_shapes_are_not_merged():
     agent = GPExpectedImprovement()
     small, large = _request(agent, BOX, 5, 0), _request(agent, BOX, 9, 1)
     assert executor.shape_key(agent, small) != executor.shape_key(agent, large)
-    merger = executor.Merger(max_wait_s=0.2, max_batch=2)
-    _submit_together(merger, agent, [small, large])
-    assert sorted(len(b.requests) for b in merger.served) == [1, 1]
+    planner = executor.PlannerThread(merge=True, max_wait_s=0.2, max_batch=2)
+    _submit_together(planner, agent, [small, large])
+    assert sorted(planner.served) == [1, 1]
 
 
 def test_a_full_batch_is_served_without_waiting_out_the_bound():
+    agent = GPExpectedImprovement()
+    requests = [_request(agent, BOX, 3, seed) for seed in range(3)]
+    planner = executor.PlannerThread(merge=True, max_wait_s=3600.0, max_batch=3)
+    _submit_together(planner, agent, requests)  # would hang for an hour if the size were ignored
+    assert list(planner.served) == [3]
+
+
+@pytest.mark.parametrize("merge", [False, True])
+def test_a_lone_request_is_served_alone(merge):
+    agent = GPExpectedImprovement()
+    planner = executor.PlannerThread(merge=merge, max_wait_s=0.02, max_batch=8)
+    proposal = planner.propose(agent, _request(agent, BOX, 3, 0))
+    assert proposal.points.shape == (1, 2)
+    assert list(planner.served) == [1]
+
+
+def test_agents_without_propose_many_are_served_one_by_one():
     agent = RandomAgent()
     requests = [_request(agent, BOX, 3, seed) for seed in range(3)]
-    merger = executor.Merger(max_wait_s=3600.0, max_batch=3)
-    _submit_together(merger, agent, requests)  # would hang for an hour if the size were ignored
-    assert [len(b.requests) for b in merger.served] == [3]
-
-
-@pytest.mark.parametrize("max_batch", [1, 8])
-def test_a_lone_request_waits_at_most_the_bound(max_batch):
-    agent = RandomAgent()
-    merger = executor.Merger(max_wait_s=0.02, max_batch=max_batch)
-    proposal = merger.submit(agent, _request(agent, BOX, 3, 0))
-    assert proposal.points.shape == (1, 2)
-    (batch,) = merger.served
-    assert len(batch.requests) == 1 and batch.closed
-    if max_batch == 1:
-        assert batch.requested_waits == []  # already full: no wait at all
-    waits = batch.requested_waits
-    assert all(0 < w <= merger.max_wait_s for w in waits)
-    assert waits == sorted(waits, reverse=True)  # each wait runs to the same deadline
+    planner = executor.PlannerThread(merge=True, max_wait_s=120.0, max_batch=3)
+    _submit_together(planner, agent, requests)  # would wait two minutes if it were merged
+    assert list(planner.served) == [1, 1, 1]
 
 
 def test_a_failing_request_fails_alone():
@@ -117,12 +119,12 @@ def test_a_failing_request_fails_alone():
     good = _request(agent, POOL, 6, 0)
     one_left = good._replace(key=executor.planning_key(1, 6), excluded=np.arange(40) > 0)
     nothing_left = good._replace(excluded=np.ones(40, bool))
-    merger = executor.Merger(max_wait_s=120.0, max_batch=3)
+    planner = executor.PlannerThread(merge=True, max_wait_s=120.0, max_batch=3)
     results: dict[int, object] = {}
 
     def one(i, request):
         try:
-            results[i] = merger.submit(agent, request)
+            results[i] = planner.propose(agent, request)
         except ValueError as err:
             results[i] = err
 
@@ -137,6 +139,71 @@ def test_a_failing_request_fails_alone():
     assert isinstance(results[0], Proposal) and isinstance(results[1], Proposal)
     assert results[1].candidate_index.tolist() == [0]
     assert isinstance(results[2], ValueError)
+
+
+def test_calls_from_many_threads_never_run_at_once():
+    """Two XLA programs with batched LAPACK solves running at once can deadlock jaxlib's
+    CPU thread pool; the planner thread must run one call at a time, in a thread of its own."""
+    planner = executor.PlannerThread()
+    running, overlap, where = [0], [0], set()
+    lock = threading.Lock()
+    solve = jax.jit(jax.vmap(lambda a, b: jax.scipy.linalg.solve_triangular(a, b, lower=True)))
+    factors = jnp.tile(jnp.eye(8) * 2.0, (64, 1, 1))
+
+    def work() -> float:
+        with lock:
+            running[0] += 1
+            overlap[0] = max(overlap[0], running[0])
+        where.add(threading.current_thread().name)
+        value = float(jnp.sum(solve(factors, jnp.ones((64, 8, 2)))))
+        with lock:
+            running[0] -= 1
+        return value
+
+    results: list[float] = []
+    threads = [
+        threading.Thread(target=lambda: results.extend(planner.call(work) for _ in range(20)))
+        for _ in range(6)
+    ]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert results == [64 * 8 * 2 * 0.5] * 120
+    assert overlap == [1] and where == {"basil-planner"}
+
+
+def test_errors_reach_the_caller_and_nested_calls_run_inline():
+    planner = executor.PlannerThread()
+    with pytest.raises(ZeroDivisionError):
+        planner.call(lambda: 1 / 0)
+    assert planner.call(lambda: planner.call(lambda: 41) + 1) == 42  # would hang if queued
+
+
+def test_a_stopped_planner_still_serves_later_calls():
+    planner = executor.PlannerThread()
+    assert planner.call(lambda: 1) == 1
+    planner.stop()
+    assert planner.call(lambda: 2) == 2
+
+
+def test_warm_up_work_waits_until_no_request_does():
+    planner = executor.PlannerThread()
+    release, order = threading.Event(), []
+    busy = threading.Thread(target=planner.call, args=(release.wait,))
+    busy.start()
+    while planner._thread is None or planner._queue:
+        threading.Event().wait(0.001)  # until the planner thread holds the blocking call
+    warm = threading.Thread(target=lambda: planner.call(order.append, "warm-up", warm_up=True))
+    warm.start()
+    request = threading.Thread(target=lambda: planner.call(order.append, "request"))
+    request.start()
+    while len(planner._warm_ups) + len(planner._queue) < 2:
+        threading.Event().wait(0.001)  # both queued behind the blocking call
+    release.set()
+    for thread in (busy, warm, request):
+        thread.join()
+    assert order == ["request", "warm-up"]
 
 
 def test_the_compilation_cache_directory_gets_populated(tmp_path):
