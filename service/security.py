@@ -17,6 +17,7 @@ from argon2.exceptions import InvalidHashError, VerificationError
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from service.db import Database
 from service.models import ApiKey, Project
 
 SCOPES = ("read", "propose", "observe", "admin")
@@ -95,25 +96,28 @@ class Authenticator:
         self._cache: dict[bytes, tuple[float, Principal]] = {}
         self._lock = threading.Lock()
 
-    def authenticate(self, session: Session, token: str) -> Principal | None:
-        if self._admin_key and hmac.compare_digest(token.encode(), self._admin_key.encode()):
-            project = session.scalars(
-                select(Project).where(Project.name == DEFAULT_PROJECT)
-            ).one()  # created at start by ensure_admin_key
-            return Principal(ENV_ADMIN_ID, "admin", project.id, project.name, frozenset({"admin"}))
+    def authenticate(self, db: Database, token: str) -> Principal | None:
+        """The key's principal; a verified key (the admin key too) is remembered for
+        ``cache_s``, so a busy robot's requests skip argon2 and the database."""
         digest = hashlib.sha256(token.encode()).digest()
         now = time.monotonic()
         with self._lock:
             cached = self._cache.get(digest)
         if cached and cached[0] > now:
             return cached[1]
-        principal = self._verify(session, token)
+        with db.read() as session:
+            principal = self._verify(session, token)
         if principal is not None:
             with self._lock:
                 self._cache[digest] = (now + self._cache_s, principal)
         return principal
 
     def _verify(self, session: Session, token: str) -> Principal | None:
+        if self._admin_key and hmac.compare_digest(token.encode(), self._admin_key.encode()):
+            project = session.scalars(
+                select(Project).where(Project.name == DEFAULT_PROJECT)
+            ).one()  # created at start by ensure_admin_key
+            return Principal(ENV_ADMIN_ID, "admin", project.id, project.name, frozenset({"admin"}))
         parts = token.split("_", 2)  # the secret may itself contain "_"
         well_formed = len(parts) == 3 and parts[0] == "basil"
         key_id, secret = (parts[1], parts[2]) if well_formed else ("", "")

@@ -56,10 +56,7 @@ def authenticate(request: Request, runtime: Runtime, token: str | None) -> Princ
             "too many failed authentications from this address; wait and retry",
             headers={"Retry-After": str(wait)},
         )
-    principal = None
-    if token:
-        with runtime.db.read() as session:
-            principal = runtime.auth.authenticate(session, token)
+    principal = runtime.auth.authenticate(runtime.db, token) if token else None
     if principal is None:
         runtime.limiter.fail(address)
         raise Problem(

@@ -15,8 +15,8 @@ from tests.service.conftest import make_campaign
 
 
 def _admin(client) -> Principal:
-    with client.app.state.runtime.db.read() as session:
-        return client.app.state.runtime.auth.authenticate(session, "test-admin-key")
+    runtime = client.app.state.runtime
+    return runtime.auth.authenticate(runtime.db, "test-admin-key")
 
 
 def _pending(db, campaign_id: str) -> int:
