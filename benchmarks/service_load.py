@@ -26,7 +26,9 @@ import threading
 import time
 from pathlib import Path
 
+import httpx
 import numpy as np
+from prometheus_client.parser import text_string_to_metric_families
 from rich.console import Console
 from rich.table import Table
 
@@ -61,8 +63,20 @@ def _seeded_campaign(client: BasilClient, agent: str, seed: int) -> str:
     return cid
 
 
+def _planner_batches(server: ServerProcess) -> tuple[float, float]:
+    """(planner calls, experiments planned) so far, from the server's ``/metrics``."""
+    text = httpx.get(f"{server.base_url}/metrics", timeout=30.0).text
+    totals = {"basil_planner_batch_size_count": 0.0, "basil_planner_batch_size_sum": 0.0}
+    for family in text_string_to_metric_families(text):
+        for sample in family.samples:
+            if sample.name in totals:
+                totals[sample.name] += sample.value
+    return totals["basil_planner_batch_size_count"], totals["basil_planner_batch_size_sum"]
+
+
 def _load(server: ServerProcess, campaigns: list[str], repeats: int) -> dict:
-    """Every client proposes ``repeats`` times on its own campaign, all starting together."""
+    """Every client proposes ``repeats`` times on its own campaign, all starting together;
+    also the mean number of proposals per planner call (the merged batch size)."""
     clients = len(campaigns)
     latencies: list[list[float]] = [[] for _ in range(clients)]
     barrier = threading.Barrier(clients + 1)
@@ -80,13 +94,16 @@ def _load(server: ServerProcess, campaigns: list[str], repeats: int) -> dict:
     threads = [threading.Thread(target=robot, args=(i,)) for i in range(clients)]
     for thread in threads:
         thread.start()
+    calls_before, planned_before = _planner_batches(server)
     barrier.wait()
     start = time.perf_counter()
     for thread in threads:
         thread.join()
     wall = time.perf_counter() - start
+    calls, planned = _planner_batches(server)
     total = clients * repeats
     return {"clients": clients, "proposals": total, "seconds": wall, "per_s": total / wall,
+            "mean_batch": (planned - planned_before) / max(calls - calls_before, 1.0),
             **_percentiles([s for client_s in latencies for s in client_s])}
 
 
@@ -169,11 +186,11 @@ def main() -> None:
     args.json.write_text(json.dumps(result, indent=2))
 
     table = Table(title=f"proposal load, {args.agent}, single proposals, own campaign each")
-    for column in ("merge", "clients", "p50 ms", "p99 ms", "proposals/s"):
+    for column in ("merge", "clients", "p50 ms", "p99 ms", "proposals/s", "mean batch"):
         table.add_column(column, justify="right")
     for r in rows:
         table.add_row(str(r["merge"]), str(r["clients"]), f"{r['p50_ms']:.1f}",
-                      f"{r['p99_ms']:.1f}", f"{r['per_s']:.1f}")
+                      f"{r['p99_ms']:.1f}", f"{r['per_s']:.1f}", f"{r['mean_batch']:.1f}")
     console.print(table)
     ratio_table = Table(title="merging / no merging (same run)")
     for column in ("clients", "throughput ratio", "p99 ratio"):
