@@ -215,6 +215,7 @@ class AgentRun(NamedTuple):
     outcomes: np.ndarray  # [N, T] what the agent observed
     seconds: np.ndarray  # [N, T] wall time of every proposal
     takes_reward: bool
+    update_seconds: np.ndarray  # [N, T] wall time of every update (GP agents refit there)
 
 
 def campaign_seed(seed: int, task: int) -> int:
@@ -243,7 +244,7 @@ def run_agent(
     measured = [np.zeros(len(s.pool), bool) if s.is_pool else None for s in suite.spaces]
     frame_dim = suite.spaces[0].frame_dim
     nothing_pending = np.zeros((0, frame_dim))
-    values, outcomes, seconds = (np.zeros((suite.size, steps)) for _ in range(3))
+    values, outcomes, seconds, update_seconds = (np.zeros((suite.size, steps)) for _ in range(4))
     for t in range(steps):
         points = np.zeros((suite.size, frame_dim))
         indices = np.zeros(suite.size, int)
@@ -262,9 +263,11 @@ def run_agent(
         values[:, t] = suite.values(actions)
         outcomes[:, t] = suite.outcomes(jax.random.fold_in(outcome_root, t), actions)
         for i, space in enumerate(suite.spaces):
+            start = time.perf_counter()
             beliefs[i] = agent.update(space, beliefs[i], points[i], float(outcomes[i, t]))
+            update_seconds[i, t] = time.perf_counter() - start
         advance(suite.size)
-    return AgentRun(values, outcomes, seconds, takes_reward)
+    return AgentRun(values, outcomes, seconds, takes_reward, update_seconds)
 
 
 def _pool_index(agent: Agent, candidate_index: np.ndarray | None, measured: np.ndarray) -> int:
@@ -311,6 +314,10 @@ def summarize_run(
         "seconds_per_proposal": {
             "median": float(np.median(run.seconds)),
             "mean": float(np.mean(run.seconds)),
+        },
+        "seconds_per_update": {
+            "median": float(np.median(run.update_seconds)),
+            "mean": float(np.mean(run.update_seconds)),
         },
         "simple_regret_curve": [stats.median_summary(simple[:, t]) for t in range(steps)],
         "per_task": {
@@ -403,8 +410,14 @@ def _interval(summary: dict[str, float], centre: str, digits: int = 4) -> str:
     return f"{summary[centre]:.{digits}f} [{summary['lo']:.{digits}f}, {summary['hi']:.{digits}f}]"
 
 
+def _latency(row: dict[str, Any]) -> tuple[float, float]:
+    """Median seconds per proposal and per update."""
+    return row["seconds_per_proposal"]["median"], row["seconds_per_update"]["median"]
+
+
 def results_table(report: dict[str, Any]) -> Table:
-    """Medians / means with 99% BCa intervals; latency also as a ratio to the first agent."""
+    """Medians / means with 99% BCa intervals; latency of a proposal and of an update (agents
+    that refit their model there), and their sum as a ratio to the first agent's."""
     rows = report["results"]
     first = rows[0] if rows else {}
     title = f"{first.get('prior', '')} D={first.get('dims')} T={first.get('steps')}, " + (
@@ -420,7 +433,8 @@ def results_table(report: dict[str, Any]) -> Table:
     if any("experiments_to_quantile" in r for r in rows):
         table.add_column("steps to top 1% (reached)", justify="right")
     table.add_column("s / proposal", justify="right")
-    table.add_column(f"× {first.get('agent', '')}", justify="right")
+    table.add_column("s / update", justify="right")
+    table.add_column(f"× {first.get('agent', '')} (both)", justify="right")
     for row in rows:
         cells = [row["agent"]]
         cells += [_interval(s, "median") for s in row["simple_regret"].values()]
@@ -430,8 +444,12 @@ def results_table(report: dict[str, Any]) -> Table:
         if "experiments_to_quantile" in row:
             hits = row["experiments_to_quantile"]
             cells.append(f"{_interval(hits, 'median', 1)} ({hits['reached']:.0%})")
-        latency = row["seconds_per_proposal"]["median"]
-        cells += [f"{latency:.4f}", f"{latency / first['seconds_per_proposal']['median']:.2f}"]
+        proposal, update = _latency(row)
+        cells += [
+            f"{proposal:.4f}",
+            f"{update:.4f}",
+            f"{(proposal + update) / sum(_latency(first)):.2f}",
+        ]
         table.add_row(*cells)
     return table
 
@@ -467,7 +485,8 @@ def bench(
     JSON: ``{"results": [{"agent", "prior", "dims", "arms", "steps", "tasks", "simple_regret":
     {"<t>": {"median", "lo", "hi"}}, "cumulative_regret": {"mean", "lo", "hi"}, "bayes_regret":
     {"mean", "se"} (Beta-Bernoulli bandits), "experiments_to_quantile" (pools),
-    "seconds_per_proposal": {"median"}, ...}], ...}``; lo/hi are 99% BCa bounds.
+    "seconds_per_proposal": {"median"}, "seconds_per_update": {"median"}, ...}], ...}``;
+    lo/hi are 99% BCa bounds.
     """
     console = Console()
     if prior not in PRIORS:

@@ -116,9 +116,3 @@ def maximize(
 
     (x, _), _ = jax.lax.scan(step, (x0, optimiser.init(x0)), length=steps)
     return x, acquisition(post, x, kind, beta)
-
-
-# ``maximize`` over the posteriors, incumbents and keys of several campaigns at once
-maximize_many = jax.jit(
-    jax.vmap(maximize, in_axes=(0, 0, 0, None, None)), static_argnames=("kind",)
-)

@@ -1,10 +1,13 @@
 """GP Bayesian optimisation agents: ``gp-ei`` (log-EI), ``gp-ucb``, ``gp-thompson``.
 
-Every proposal refits the GP (MAP hyperparameters, ``gp_model.fit``) on the standardised
-observations, fantasises the pending experiments with the Kriging believer (posterior mean
-as the outcome, hyperparameters kept), then fills the batch greedily, fantasising each pick
-before the next. The first ``initial_design`` experiments of a campaign come from one
-scrambled Sobol sequence seeded by the campaign seed (in pools: the nearest free members).
+Every ``update`` refits the MAP hyperparameters (``gp_model.fit``) on the standardised
+observations, warm-started from the previous fit, with a PRNG key derived from the campaign
+seed and the number of observations; the belief carries the fitted ``GPParams``. A proposal
+conditions the GP on the observations with those hyperparameters, fantasises the pending
+experiments with the Kriging believer (posterior mean as the outcome, hyperparameters kept),
+then fills the batch greedily, fantasising each pick before the next. The first
+``initial_design`` experiments of a campaign come from one scrambled Sobol sequence seeded
+by the campaign seed (in pools: the nearest free members).
 
 Where the next point comes from:
 - finite pool: enumeration of the free members (excluded ones and earlier picks skipped);
@@ -15,15 +18,19 @@ Where the next point comes from:
   projected uniform points plus 128 Gaussian perturbations (scale 0.05) of the 4 best
   observations; in pools, over the whole pool (a random 512 free members in larger pools).
 
-The belief is ``{"x": [n, d], "y": [n], "seed": []}``; hyperparameters are not stored, so
-replaying the observation log rebuilds the same proposals.
+The belief is ``{"x": [n, d], "y": [n], "seed": [], "log_lengthscale": [H, d],
+"log_noise": [H]}``: row ``k`` of the hyperparameters is the fit on the
+first ``n - k`` observations (``default_params`` where that is none), ``H = OOD_WINDOW + 1``
+rows so that the OOD score needs no fit of its own. Every fit is a deterministic function
+of the observations and the seed, so replaying the observation log rebuilds the same belief.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Hashable
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from functools import partial
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -44,6 +51,7 @@ from agents.space import DesignSpace
 
 THOMPSON_UNIFORM, THOMPSON_LOCAL, THOMPSON_ELITES, MAX_SAMPLE_SET = 384, 128, 4, 512
 REFERENCE_POINTS, OOD_WINDOW = 64, 3
+FIT_HISTORY = OOD_WINDOW + 1  # fits the belief keeps: on all n observations, n - 1, ...
 
 
 class Standardiser:
@@ -94,6 +102,34 @@ def _posterior_of_first(params: GPParams, data: GPData, m: jax.Array) -> GPPoste
     return gp_model.condition(params, data._replace(mask=(index < m).astype(jnp.float32)))
 
 
+def _stored(history: GPParams) -> Belief:
+    """Stacked hyperparameters [FIT_HISTORY, ...] as belief entries (numpy, serialisable)."""
+    return {name: np.asarray(leaf) for name, leaf in history._asdict().items()}
+
+
+def _history(belief: Belief) -> GPParams:
+    """The stored fits, left in numpy: jitted functions take them without eager copies."""
+    return GPParams(*(np.asarray(belief[name], np.float32) for name in GPParams._fields))
+
+
+def _fit_row(belief: Belief, row: int) -> GPParams:
+    """The fit on the first ``n - row`` observations."""
+    return jax.tree.map(lambda leaf: leaf[row], _history(belief))
+
+
+@jax.jit
+def _condition_on_latest(history: GPParams, data: GPData) -> GPPosterior:
+    return gp_model.condition(jax.tree.map(lambda leaf: leaf[0], history), data)
+
+
+@partial(jax.jit, static_argnames=("restarts", "steps"))
+def _refit(data: GPData, key: jax.Array, history: GPParams, restarts: int, steps: int):
+    """A new fit warm-started from the latest, pushed onto the front of the history."""
+    latest = jax.tree.map(lambda leaf: leaf[0], history)
+    params = gp_model.fit(data, key, latest, restarts=restarts, steps=steps)
+    return jax.tree.map(lambda new, old: jnp.concatenate([new[None], old[:-1]]), params, history)
+
+
 @jax.jit
 def _summary(params: GPParams, data: GPData, n: jax.Array, ref: jax.Array, query: jax.Array):
     """Predictive at ``query``; entropy and KL(b_n || b_{n-1}) of noisy outcomes at ``ref``."""
@@ -128,6 +164,7 @@ def _surprise(params: GPParams, data: GPData, n: jax.Array) -> jax.Array:
 class GPAgent(Agent):
     """Shared model fitting, batching and search; subclasses pick the acquisition."""
 
+    version = "2"  # beliefs carry the fitted hyperparameters
     design_spaces = "any box, integer, categorical, pool"
     kind: ClassVar[str]
 
@@ -144,22 +181,33 @@ class GPAgent(Agent):
         self.fit_steps = fit_steps
 
     def init_belief(self, space: DesignSpace, seed: int) -> Belief:
-        return {"x": np.zeros((0, space.frame_dim)), "y": np.zeros((0,)), "seed": np.array(seed)}
-
-    def update(self, space: DesignSpace, belief: Belief, x: np.ndarray, y: float) -> Belief:
+        default = gp_model.default_params(space.frame_dim)
+        history = jax.tree.map(lambda leaf: jnp.stack([leaf] * FIT_HISTORY), default)
         return {
-            "x": np.vstack([belief["x"], np.asarray(x, float)[None]]),
-            "y": np.append(belief["y"], float(y)),
-            "seed": belief["seed"],
+            "x": np.zeros((0, space.frame_dim)),
+            "y": np.zeros((0,)),
+            "seed": np.array(seed),
+            **_stored(history),
         }
 
-    def _fit(self, belief: Belief, extra: int, key: jax.Array) -> GPPosterior:
-        """Posterior on the standardised observations, with room for ``extra`` fantasies."""
-        data = self._padded(belief, extra)
-        if len(belief["y"]) == 0:
-            return gp_model.condition(gp_model.default_params(data.x.shape[1]), data)
-        params = gp_model.fit(data, key, restarts=self.fit_restarts, steps=self.fit_steps)
-        return gp_model.condition(params, data)
+    def update(self, space: DesignSpace, belief: Belief, x: np.ndarray, y: float) -> Belief:
+        """Appends the observation and refits the hyperparameters (the costly part)."""
+        grown = {
+            **belief,
+            "x": np.vstack([belief["x"], np.asarray(x, float)[None]]),
+            "y": np.append(belief["y"], float(y)),
+        }
+        n = len(grown["y"])
+        key = jax.random.fold_in(jax.random.key(int(belief["seed"])), n)
+        history = _refit(
+            self._padded(grown, 0), key, _history(belief), self.fit_restarts, self.fit_steps
+        )
+        return {**grown, **_stored(history)}
+
+    def _posterior(self, belief: Belief, extra: int) -> GPPosterior:
+        """Posterior on the standardised observations under the stored fit, with room for
+        ``extra`` fantasies."""
+        return _condition_on_latest(_history(belief), self._padded(belief, extra))
 
     @staticmethod
     def _padded(belief: Belief, extra: int) -> GPData:
@@ -180,35 +228,18 @@ class GPAgent(Agent):
         return self.propose_many([request])[0]
 
     def propose_many(self, requests: list[ProposalRequest]) -> list[Proposal]:
-        """Requests whose data buffers have the same shape are fitted by one vmapped
-        ``fit_many`` and, for box campaigns, get their first batch item from one vmapped
-        ``maximize_many``; vmapping changes no number, so each proposal equals the one a
-        lone ``propose`` returns."""
+        """Box requests whose data buffers have the same shape get their first batch item
+        from one vmapped ascent (``_first_ascents``); vmapping changes no number, so each
+        proposal equals the one a lone ``propose`` returns."""
         plans = [self._plan(request) for request in requests]
         searches = [p for p in plans if isinstance(p, _Plan)]
-        for p in searches:
-            if len(p.request.belief["y"]) == 0:  # no data to fit (initial_design = 0)
-                p.post = gp_model.condition(gp_model.default_params(p.data.x.shape[1]), p.data)
-        fitted = [p for p in searches if p.post is None]
-        for group in _groups(fitted, lambda p: p.data.x.shape):
-            params = gp_model.fit_many(
-                _stack([p.data for p in group]),
-                _stack([p.fit_key for p in group]),
-                restarts=self.fit_restarts,
-                steps=self.fit_steps,
-            )
-            for i, p in enumerate(group):
-                p.post = gp_model.condition(jax.tree.map(lambda leaf, i=i: leaf[i], params), p.data)
-        for p in searches:
-            for x in p.pending:
-                p.post = gp_model.believe(p.post, jnp.asarray(x, jnp.float32))
         if self.kind != "thompson":
             box = [p for p in searches if not p.request.space.is_pool]
-            for group in _groups(box, lambda p: p.data.x.shape):
-                relaxed, _ = acquisition.maximize_many(
-                    _stack([p.post for p in group]),
-                    _stack([jnp.asarray(p.incumbent, jnp.float32) for p in group]),
-                    _stack([p.first_search_key for p in group]),
+            for group in _groups(box, lambda p: p.post.data.x.shape):
+                relaxed = _first_ascents(
+                    _padded_to_power_of_two([p.post for p in group]),
+                    _padded_to_power_of_two([_incumbent(p.request.belief) for p in group]),
+                    _padded_to_power_of_two([p.request.key for p in group]),
                     self.kind,
                     self.beta,
                 )
@@ -218,7 +249,7 @@ class GPAgent(Agent):
 
     def _plan(self, request: ProposalRequest) -> Proposal | _Plan:
         """The initial design straight away, or what the model-based search needs."""
-        space, belief, pending, count, _, key, excluded = request
+        space, belief, pending, count, _, _, excluded = request
         pending = np.asarray(pending, float).reshape(-1, space.frame_dim)
         free = np.ones(len(space.pool), bool) if space.is_pool else None
         if free is not None and excluded is not None:
@@ -231,10 +262,10 @@ class GPAgent(Agent):
             if free is None:
                 return Proposal(points)
             return self._nearest_free(space, points, free)
-        fit_key, search_key = jax.random.split(key)
-        return _Plan(
-            request, pending, free, self._padded(belief, len(pending) + count), fit_key, search_key
-        )
+        post = self._posterior(belief, len(pending) + count)
+        for x in pending:
+            post = gp_model.believe(post, jnp.asarray(x, jnp.float32))
+        return _Plan(request, free, post)
 
     def _search(self, plan: _Plan) -> Proposal:
         """Greedy batch: each pick is fantasised before the next."""
@@ -242,7 +273,8 @@ class GPAgent(Agent):
         post, free = plan.post, plan.free
         chosen: list[np.ndarray] = []
         indices: list[int] = []
-        for slot, slot_key in enumerate(jax.random.split(plan.search_key, count)):
+        for slot in range(count):
+            slot_key = jax.random.fold_in(plan.request.key, slot)
             if free is None:
                 relaxed = plan.first_relaxed if slot == 0 else None
                 x = self._search_box(space, post, belief, chosen, slot_key, relaxed)
@@ -252,7 +284,8 @@ class GPAgent(Agent):
                 indices.append(index)
                 x = space.pool[index]
             chosen.append(x)
-            post = gp_model.believe(post, jnp.asarray(x, jnp.float32))
+            if slot + 1 < count:
+                post = gp_model.believe(post, jnp.asarray(x, jnp.float32))
         return Proposal(np.stack(chosen), np.array(indices) if free is not None else None)
 
     def _nearest_free(self, space: DesignSpace, points: np.ndarray, free: np.ndarray) -> Proposal:
@@ -293,23 +326,23 @@ class GPAgent(Agent):
         relaxed: np.ndarray | None = None,
     ) -> np.ndarray:
         """Best projected point not already in the batch (a random valid one if all are);
-        ``relaxed``: the ascent's end points when a merged call has already run it."""
-        search_key, sample_key, fallback_key = jax.random.split(key, 3)
+        ``key``: the batch item's; ``relaxed``: the ascent's end points when a merged call
+        has already run it."""
         if self.kind == "thompson":
-            candidates = self._thompson_candidates(space, belief, search_key)
-            values = _joint_sample(post, jnp.asarray(candidates, jnp.float32), sample_key)
+            candidate_key, sample_key = jax.random.split(key)
+            candidates = self._thompson_candidates(space, belief, candidate_key)
+            values = _joint_sample(post, candidates.astype(np.float32), sample_key)
         else:
             if relaxed is None:
-                incumbent = jnp.asarray(_incumbent(belief), jnp.float32)
-                relaxed, _ = acquisition.maximize(post, incumbent, search_key, self.kind, self.beta)
+                relaxed, _ = acquisition.maximize(
+                    post, _incumbent(belief), key, self.kind, self.beta
+                )
             candidates = space.project(np.asarray(relaxed, float))
-            values = acquisition.evaluate(
-                post, jnp.asarray(candidates, jnp.float32), self.kind, self.beta
-            )
+            values = acquisition.evaluate(post, candidates.astype(np.float32), self.kind, self.beta)
         for index in np.argsort(-np.asarray(values)):
             if not _same_point(candidates[index], chosen):
                 return candidates[index]
-        rng = _rng(fallback_key)
+        rng = _rng(jax.random.fold_in(key, 1))
         fallback = space.project(rng.uniform(size=(64, space.frame_dim)))
         fresh = [p for p in fallback if not _same_point(p, chosen)]
         return fresh[0] if fresh else fallback[0]
@@ -333,8 +366,7 @@ class GPAgent(Agent):
         each predicted from the ones before it by the GP fitted (hyperparameters and
         standardisation) on the observations before all three; 0 until that fit has 2."""
         n = len(belief["y"])
-        key = jax.random.key(int(belief["seed"]))
-        post = self._fit(belief, 0, key)
+        post = self._posterior(belief, 0)
         standardiser = Standardiser(belief["y"])
         ref = jnp.asarray(_reference_set(space), jnp.float32)
         query = jnp.asarray(np.asarray(query, float).reshape(-1, space.frame_dim), jnp.float32)
@@ -343,37 +375,47 @@ class GPAgent(Agent):
             step=n,
             entropy=float(entropy) + len(ref) * np.log(standardiser.scale),
             consecutive_kl=float(kl) if n > 0 else 0.0,
-            ood_score=self._ood_score(belief, key),
+            ood_score=self._ood_score(belief),
             mean=np.asarray(mean, float) * standardiser.scale + standardiser.mean,
             std=np.sqrt(np.asarray(var, float)) * standardiser.scale,
         )
 
-    def _ood_score(self, belief: Belief, key: jax.Array) -> float:
+    @staticmethod
+    def _ood_score(belief: Belief) -> float:
         n = len(belief["y"])
         known = n - OOD_WINDOW
         if known < 2:
             return 0.0
         x, y = belief["x"], belief["y"]
         standardise = Standardiser(y[:known])
-        size = gp_model.capacity(n)
-        params = gp_model.fit(
-            gp_model.pad(x[:known], standardise(y[:known]), size),
-            key,
-            restarts=self.fit_restarts,
-            steps=self.fit_steps,
-        )
-        return float(_surprise(params, gp_model.pad(x, standardise(y), size), jnp.asarray(n)))
+        data = gp_model.pad(x, standardise(y), gp_model.capacity(n))
+        return float(_surprise(_fit_row(belief, OOD_WINDOW), data, jnp.asarray(n)))
 
 
 def _incumbent(belief: Belief) -> np.ndarray:
     return belief["x"][np.argmax(belief["y"])]
 
 
-def _stack(trees: list) -> Any:
-    """Stacked along a new leading axis, padded (by repeating the last) to a power of two so
-    that merged calls compile for a few batch sizes only."""
-    padded = trees + trees[-1:] * ((1 << (len(trees) - 1).bit_length()) - len(trees))
-    return jax.tree.map(lambda *leaves: jnp.stack(leaves), *padded)
+def _padded_to_power_of_two(items: list) -> list:
+    """Padded by repeating the last, so that merged calls compile for a few sizes only."""
+    return items + items[-1:] * ((1 << (len(items) - 1).bit_length()) - len(items))
+
+
+@partial(jax.jit, static_argnames=("kind",))
+def _first_ascents(
+    posts: list[GPPosterior],
+    incumbents: list[np.ndarray],
+    request_keys: list[jax.Array],
+    kind: acquisition.Kind,
+    beta: float,
+) -> jax.Array:
+    """``maximize`` for the first batch item of several requests, stacked and vmapped in
+    one call; each gets the key ``_search`` gives that item. End points [R, starts, d]."""
+    stacked = jax.tree.map(lambda *leaves: jnp.stack(leaves), *posts)
+    keys = jnp.stack([jax.random.fold_in(key, 0) for key in request_keys])
+    search = jax.vmap(acquisition.maximize, in_axes=(0, 0, 0, None, None))
+    relaxed, _ = search(stacked, jnp.stack(incumbents), keys, kind, beta)
+    return relaxed
 
 
 def _groups(plans: list[_Plan], key: Callable[[_Plan], Hashable]) -> list[list[_Plan]]:
@@ -385,25 +427,12 @@ def _groups(plans: list[_Plan], key: Callable[[_Plan], Hashable]) -> list[list[_
 
 @dataclass
 class _Plan:
-    """One request between its (possibly merged) fit and search."""
+    """One request between its conditioned posterior and its (possibly merged) search."""
 
     request: ProposalRequest
-    pending: np.ndarray  # [P, frame_dim]
     free: np.ndarray | None  # [N] pool members still proposable
-    data: GPData  # the padded, standardised observations
-    fit_key: jax.Array
-    search_key: jax.Array
-    post: GPPosterior | None = None  # after the fit and the pending fantasies
+    post: GPPosterior  # with the pending experiments fantasised
     first_relaxed: np.ndarray | None = None  # merged ascent end points for the first item
-
-    @property
-    def incumbent(self) -> np.ndarray:
-        return _incumbent(self.request.belief)
-
-    @property
-    def first_search_key(self) -> jax.Array:
-        """The key ``_search_box`` would pass to ``maximize`` for the first batch item."""
-        return jax.random.split(jax.random.split(self.search_key, self.request.count)[0], 3)[0]
 
     def finish(self, agent: GPAgent) -> Proposal:
         return agent._search(self)

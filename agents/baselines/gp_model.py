@@ -4,12 +4,17 @@ Data live in fixed-capacity buffers (``capacity``: the next power of two >= n, a
 with a mask, so one compiled function serves every campaign step up to the capacity. Masked
 rows are decoupled from the rest (unit diagonal, zero targets): they change neither the
 posterior nor the log-determinant, and the marginal likelihood only by a constant that we
-remove. Outcomes are expected standardised by the caller (zero mean, unit variance).
+remove. Outcomes are expected standardised by the caller (zero mean, unit variance), and the
+kernel's signal variance is that unit variance, as in BoTorch 0.18's SingleTaskGP (no
+outputscale): a fitted one grew to 1.3-3.7 on fourier tasks, and gp-ei explored more for no
+gain (cumulative regret 14.5 instead of 13.8 on 90 4-D tuning tasks).
 
-Hyperparameters are MAP estimates in log space under the priors BoTorch uses for its
-SingleTaskGP (length-scale LogNormal(sqrt(2) + log(d) / 2, sqrt(3)), noise variance
-LogNormal(-4, 1)) plus LogNormal(0, 1.5) on the signal variance, clipped to bounds that keep
-float32 Cholesky factors stable; Adam from a few random restarts, the best fit kept.
+Hyperparameters are MAP estimates under the priors of BoTorch's SingleTaskGP: length-scale
+LogNormal(sqrt(2) + log(d) / 2, sqrt(3)) and noise variance LogNormal(-4, 1), as densities
+of the values (as gpytorch evaluates them; as densities of the logs, their modes would sit
+e^3 and e times higher, and that smoother, noisier fit stops short of the optimum). The
+search runs in log space, clipped to bounds that keep float32 Cholesky factors stable: Adam
+from a few starts, the best fit kept.
 
 On CPU, jaxlib's Cholesky and triangular-solve kernels call the LAPACK/BLAS of scipy's
 OpenBLAS, which goes multi-threaded from about 32 rows; on a loaded machine every such call
@@ -31,7 +36,6 @@ import scipy.linalg  # noqa: F401  loads scipy's OpenBLAS now, so the limit belo
 import threadpoolctl
 
 LOG_LENGTHSCALE_BOUNDS = (math.log(5e-3), math.log(1e2))
-LOG_SIGNAL_BOUNDS = (math.log(5e-2), math.log(2e1))
 LOG_NOISE_BOUNDS = (math.log(1e-4), math.log(1.0))
 _LOG_2PI = math.log(2.0 * math.pi)
 
@@ -40,8 +44,7 @@ threadpoolctl.threadpool_limits(1, user_api="blas")
 
 class GPParams(NamedTuple):
     log_lengthscale: jax.Array  # [d]
-    log_signal: jax.Array  # [] log signal variance
-    log_noise: jax.Array  # [] log noise variance
+    log_noise: jax.Array  # [] log noise variance (the signal variance is 1)
 
 
 class GPData(NamedTuple):
@@ -74,18 +77,17 @@ def pad(x: np.ndarray, y: np.ndarray, size: int) -> GPData:
 def default_params(dim: int) -> GPParams:
     return GPParams(
         jnp.full(dim, math.log(0.3 * math.sqrt(dim)), jnp.float32),
-        jnp.zeros((), jnp.float32),
         jnp.asarray(math.log(1e-2), jnp.float32),
     )
 
 
 def matern52(params: GPParams, x1: jax.Array, x2: jax.Array) -> jax.Array:
-    """Cross-covariance [n1, n2]."""
+    """Cross-covariance [n1, n2] (unit signal variance)."""
     scale = jnp.exp(params.log_lengthscale)
     diff = x1[:, None, :] / scale - x2[None, :, :] / scale
     # the floor keeps the gradient of sqrt finite at coincident points (k is flat there)
     r = jnp.sqrt(jnp.maximum(jnp.sum(diff**2, axis=-1), 1e-12)) * math.sqrt(5.0)
-    return jnp.exp(params.log_signal) * (1.0 + r + r**2 / 3.0) * jnp.exp(-r)
+    return (1.0 + r + r**2 / 3.0) * jnp.exp(-r)
 
 
 def _gram(params: GPParams, data: GPData) -> jax.Array:
@@ -109,60 +111,64 @@ def log_marginal_likelihood(params: GPParams, data: GPData) -> jax.Array:
 
 
 def log_prior(params: GPParams) -> jax.Array:
+    """Up to a constant: LogNormal densities of the length-scales and the noise variance
+    (the ``- log`` terms are the Jacobians from their logs to the values)."""
     dim = params.log_lengthscale.shape[0]
     loc = math.sqrt(2.0) + 0.5 * math.log(dim)
-    lengthscale = -0.5 * jnp.sum((params.log_lengthscale - loc) ** 2) / 3.0
-    noise = -0.5 * (params.log_noise + 4.0) ** 2
-    signal = -0.5 * params.log_signal**2 / 1.5**2
-    return lengthscale + noise + signal
+    log_lengthscale, log_noise = params.log_lengthscale, params.log_noise
+    lengthscale = jnp.sum(-0.5 * (log_lengthscale - loc) ** 2 / 3.0 - log_lengthscale)
+    noise = -0.5 * (log_noise + 4.0) ** 2 - log_noise
+    return lengthscale + noise
 
 
 def _clip(params: GPParams) -> GPParams:
     return GPParams(
         jnp.clip(params.log_lengthscale, *LOG_LENGTHSCALE_BOUNDS),
-        jnp.clip(params.log_signal, *LOG_SIGNAL_BOUNDS),
         jnp.clip(params.log_noise, *LOG_NOISE_BOUNDS),
     )
 
 
 @partial(jax.jit, static_argnames=("restarts", "steps"))
-def fit(data: GPData, key: jax.Array, restarts: int = 4, steps: int = 100) -> GPParams:
-    """MAP hyperparameters: projected Adam on the log posterior from ``restarts`` starts
-    (the first at ``default_params``, the rest with random length-scales)."""
+def fit(
+    data: GPData, key: jax.Array, start: GPParams, restarts: int = 4, steps: int = 100
+) -> GPParams:
+    """MAP hyperparameters: projected Adam on the log posterior from ``restarts`` >= 2 starts
+    (``start``, e.g. the previous fit, then ``default_params``, the rest with random
+    length-scales). Returns the best iterate seen, so a warm start never gets worse."""
     dim = data.x.shape[1]
     base = default_params(dim)
     jitter = jax.random.uniform(key, (restarts, dim), minval=math.log(0.05), maxval=math.log(2.0))
     starts = GPParams(
-        jnp.concatenate([base.log_lengthscale[None], jitter[1:]]),
-        jnp.zeros(restarts),
-        jnp.full(restarts, base.log_noise),
+        jnp.concatenate([start.log_lengthscale[None], base.log_lengthscale[None], jitter[2:]]),
+        jnp.concatenate([start.log_noise[None], jnp.full(restarts - 1, base.log_noise)]),
     )
 
     def loss(params: GPParams) -> jax.Array:
         n = jnp.maximum(jnp.sum(data.mask), 1.0)
-        return -(log_marginal_likelihood(params, data) + log_prior(params)) / n
+        value = -(log_marginal_likelihood(params, data) + log_prior(params)) / n
+        return jnp.where(jnp.isfinite(value), value, jnp.inf)
 
     optimiser = optax.adam(optax.cosine_decay_schedule(0.1, steps, alpha=0.05))
 
     def run(start: GPParams) -> tuple[GPParams, jax.Array]:
         def step(carry, _):
-            params, state = carry
-            grads = jax.grad(loss)(params)
+            params, state, best, best_loss = carry
+            value, grads = jax.value_and_grad(loss)(params)
+            better = value < best_loss
+            best = jax.tree.map(lambda new, old: jnp.where(better, new, old), params, best)
             updates, state = optimiser.update(grads, state)
-            return (_clip(optax.apply_updates(params, updates)), state), None
+            params = _clip(optax.apply_updates(params, updates))
+            return (params, state, best, jnp.minimum(value, best_loss)), None
 
-        (params, _), _ = jax.lax.scan(step, (start, optimiser.init(start)), length=steps)
-        value = loss(params)
-        return params, jnp.where(jnp.isfinite(value), value, jnp.inf)
+        carry = (start, optimiser.init(start), start, jnp.inf)
+        (params, _, best, best_loss), _ = jax.lax.scan(step, carry, length=steps)
+        last_loss = loss(params)
+        keep_last = last_loss < best_loss
+        best = jax.tree.map(lambda new, old: jnp.where(keep_last, new, old), params, best)
+        return best, jnp.minimum(last_loss, best_loss)
 
     fitted, losses = jax.vmap(run)(starts)
     return jax.tree.map(lambda leaf: leaf[jnp.argmin(losses)], fitted)
-
-
-@partial(jax.jit, static_argnames=("restarts", "steps"))
-def fit_many(data: GPData, keys: jax.Array, restarts: int = 4, steps: int = 100) -> GPParams:
-    """``fit`` vmapped over a leading axis of equally padded buffers (several campaigns)."""
-    return jax.vmap(partial(fit, restarts=restarts, steps=steps))(data, keys)
 
 
 def predict(post: GPPosterior, xq: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -170,7 +176,7 @@ def predict(post: GPPosterior, xq: jax.Array) -> tuple[jax.Array, jax.Array]:
     k_cross = matern52(post.params, xq, post.data.x) * post.data.mask[None, :]
     mean = k_cross @ post.alpha
     v = jax.scipy.linalg.solve_triangular(post.chol, k_cross.T, lower=True)
-    var = jnp.exp(post.params.log_signal) - jnp.sum(v**2, axis=0)
+    var = 1.0 - jnp.sum(v**2, axis=0)
     return mean, jnp.maximum(var, 1e-10)
 
 

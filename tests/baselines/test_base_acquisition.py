@@ -41,7 +41,7 @@ def test_log_ei_stays_finite_and_increasing_deep_in_the_tail():
 def _posterior_1d():
     x = np.array([[0.1], [0.35], [0.6], [0.9]])
     y = np.array([-0.5, 1.0, 0.2, -1.0])
-    params = GPParams(jnp.log(jnp.array([0.15])), jnp.float32(0.0), jnp.log(jnp.float32(1e-3)))
+    params = GPParams(jnp.log(jnp.array([0.15])), jnp.log(jnp.float32(1e-3)))
     return gp_model.condition(params, gp_model.pad(x, y, 8)), x, y
 
 

@@ -4,7 +4,7 @@ import jax
 import numpy as np
 import pytest
 
-from agents.base import PlanningBudget
+from agents.base import PlanningBudget, ProposalRequest, dumps_belief, loads_belief
 from agents.baselines.gp_agents import GPExpectedImprovement, GPThompson, GPUpperConfidenceBound
 from agents.baselines.random import RandomAgent
 from agents.space import DesignSpace
@@ -164,3 +164,56 @@ def test_gp_ei_beats_random_search_on_a_fourier_toy():
     ei = np.mean([_simple_regret(GPExpectedImprovement(), s) for s in seeds])
     random = np.mean([_simple_regret(RandomAgent(), s) for s in seeds])
     assert ei < 0.5 * random
+
+
+def test_update_stores_the_fit_and_the_fits_before_it():
+    agent = GPExpectedImprovement()
+    space = _box(2)
+    points = np.random.default_rng(5).uniform(size=(6, 2))
+    beliefs = [agent.init_belief(space, 4)]
+    for x in points:
+        beliefs.append(agent.update(space, beliefs[-1], x, _objective(x)))
+    last = beliefs[-1]
+    for row in range(4):  # row k of the history is the fit made when n - k points were in
+        np.testing.assert_array_equal(
+            last["log_lengthscale"][row], beliefs[-1 - row]["log_lengthscale"][0]
+        )
+    assert not np.array_equal(last["log_lengthscale"][0], beliefs[0]["log_lengthscale"][0])
+
+
+def test_the_belief_survives_serialisation_and_a_replay_rebuilds_it():
+    agent = GPExpectedImprovement()
+    space = _box(2)
+    points = np.random.default_rng(6).uniform(size=(5, 2))
+    stored = agent.init_belief(space, 8)
+    for x in points:  # the service: load the snapshot, absorb, store it again
+        stored = loads_belief(dumps_belief(agent.update(space, stored, x, _objective(x))))
+    replayed = _observed(agent, space, points, seed=8)
+    assert set(stored) == set(replayed)
+    for name in stored:
+        np.testing.assert_array_equal(stored[name], replayed[name])
+    np.testing.assert_array_equal(
+        _propose(agent, space, stored, 2, key=3).points,
+        _propose(agent, space, replayed, 2, key=3).points,
+    )
+
+
+@pytest.mark.parametrize("policy", AGENTS)
+def test_propose_many_equals_separate_proposals(policy):
+    agent = policy()
+    space = _box(2)
+    rng = np.random.default_rng(7)
+    requests = [  # two shapes of data buffer, so two merged groups, and one initial design
+        ProposalRequest(
+            space,
+            _observed(agent, space, rng.uniform(size=(n, 2)), seed=n),
+            np.zeros((0, 2)),
+            count,
+            PlanningBudget(),
+            jax.random.key(n),
+        )
+        for n, count in [(5, 1), (6, 1), (7, 2), (12, 1), (1, 1)]
+    ]
+    merged = agent.propose_many(requests)
+    for request, proposal in zip(requests, merged, strict=True):
+        np.testing.assert_array_equal(proposal.points, agent.propose(*request).points)
