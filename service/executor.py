@@ -2,16 +2,16 @@
 
 Every agent call of the process (proposals, belief updates, summaries) runs on one planner
 thread, fed by a queue:
-- jaxlib's CPU kernels for batched Cholesky factors and triangular solves split their batch
-  over XLA's intra-op thread pool and block a pool thread until the pieces are done; two
-  such calls started from different Python threads can take every pool thread and wait on
-  each other for ever (seen as a hung server with 32 merged GP proposals on 2 cores). One
-  thread for all XLA work rules that out, and on a machine of a few cores costs little:
-  the programs are small and the request threads' Python holds the GIL anyway;
+- one XLA program at a time: jaxlib's CPU LAPACK kernels can deadlock XLA's intra-op pool
+  when two batched ones run at once (a server merging 32 GP proposals hung this way on 2
+  cores; ``agents/cpu_linalg.py`` keeps batched solves off LAPACK, and this thread keeps
+  programs from overlapping at all). On a machine of a few cores it costs little: the
+  programs are small, and the request threads' Python holds the GIL anyway;
 - merging: with ``merge`` on, the planner thread takes a proposal together with every
   queued one for the same agent and shape key (``shape_key``), waits at most ``max_wait_s``
   for more (less once ``max_batch`` have joined), and serves them with one
-  ``agent.propose_many`` call, which vmaps where the agent supports it. Under load the
+  ``agent.propose_many`` call (one compiled search for all, where the agent supports it).
+  Under load the
   queue fills while a batch is planned, so batches form without waiting.
 
 It keeps compiled planners warm two more ways:

@@ -167,7 +167,9 @@ def fit(
         best = jax.tree.map(lambda new, old: jnp.where(keep_last, new, old), params, best)
         return best, jnp.minimum(last_loss, best_loss)
 
-    fitted, losses = jax.vmap(run)(starts)
+    # mapped, not vmapped: unbatched solves stay on LAPACK (agents/cpu_linalg.py), 1.2-1.4x
+    # faster than the batched loop here
+    fitted, losses = jax.lax.map(run, starts)
     return jax.tree.map(lambda leaf: leaf[jnp.argmin(losses)], fitted)
 
 
