@@ -11,8 +11,7 @@ thread, fed by a queue:
   queued one for the same agent and shape key (``shape_key``), waits at most ``max_wait_s``
   for more (less once ``max_batch`` have joined), and serves them with one
   ``agent.propose_many`` call (one compiled search for all, where the agent supports it).
-  Under load the
-  queue fills while a batch is planned, so batches form without waiting.
+  Under load the queue fills while a batch is planned, so batches form without waiting.
 
 It keeps compiled planners warm two more ways:
 - a persistent JAX compilation cache under ``BASIL_DATA_DIR/jax-cache`` (thresholds lowered
