@@ -5,6 +5,7 @@ PostgreSQL) and bumps its version."""
 from __future__ import annotations
 
 import contextlib
+import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -55,6 +56,10 @@ class Database:
 
     def __post_init__(self) -> None:
         self.is_sqlite = self.engine.dialect.name == "sqlite"
+        # SQLite has one writer at a time and makes the others poll with growing sleeps (up
+        # to 100 ms each), so under load some writers starved for seconds; queueing this
+        # process's writers on a lock first leaves SQLite's wait to other processes.
+        self._write_lock = threading.RLock() if self.is_sqlite else contextlib.nullcontext()
         writer = self.engine.execution_options(**{_IMMEDIATE: True}) if self.is_sqlite else None
         self._reads = sessionmaker(self.engine, expire_on_commit=False)
         self._writes = sessionmaker(writer or self.engine, expire_on_commit=False)
@@ -71,7 +76,7 @@ class Database:
     @contextlib.contextmanager
     def write(self) -> Iterator[Session]:
         """One transaction; on SQLite it holds the database write lock from its start."""
-        with self._writes() as session, session.begin():
+        with self._write_lock, self._writes() as session, session.begin():
             yield session
 
     def ping(self) -> None:
