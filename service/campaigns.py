@@ -589,7 +589,7 @@ def propose(
 ) -> dict[str, Any]:
     """Plan outside the lock, then write under it; if another writer bumped the version
     meanwhile, plan again under the lock (so no pending slot is handed out twice)."""
-    with db.read() as session:
+    with executor.arriving(), db.read() as session:
         campaign = _find(session, campaign_id, project_id, lock=False)
         setup = setup_of(campaign)
         seen = campaign.version

@@ -9,7 +9,8 @@ thread, fed by a queue:
   programs are small, and the request threads' Python holds the GIL anyway;
 - merging: with ``merge`` on, the planner thread takes a proposal together with every
   queued one for the same agent and shape key (``shape_key``), waits at most ``max_wait_s``
-  for more (less once ``max_batch`` have joined), and serves them with one
+  for more while other proposal requests are still reading their campaign (``arriving``;
+  less once ``max_batch`` have joined), and serves them with one
   ``agent.propose_many`` call (one compiled search for all, where the agent supports it).
   Under load the queue fills while a batch is planned, so batches form without waiting.
 
@@ -25,11 +26,12 @@ It keeps compiled planners warm two more ways:
 from __future__ import annotations
 
 import collections
+import contextlib
 import functools
 import logging
 import threading
 import time
-from collections.abc import Callable, Hashable, Iterable
+from collections.abc import Callable, Hashable, Iterable, Iterator
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -89,7 +91,7 @@ class _Work:
         warm_up: bool = False,
     ):
         self.fn, self.agent, self.request, self.merge_key = fn, agent, request, merge_key
-        self.warm_up = warm_up  # served only when no request waits, and not in the metrics
+        self.warm_up = warm_up  # served only when no request waits
         self.result: Any = None
         self.error: BaseException | None = None
         self.done = threading.Event()
@@ -115,6 +117,8 @@ class PlannerThread:
         self.max_batch = max_batch
         self.served: collections.deque[int] = collections.deque(maxlen=64)
         self._queue: collections.deque[_Work] = collections.deque()
+        self._arriving = 0  # proposals announced (``arriving``) and not yet queued
+        self.submitted = 0  # calls queued so far, for tests and diagnostics
         self._warm_ups: collections.deque[_Work] = collections.deque()
         self._lock = threading.Condition()
         self._thread: threading.Thread | None = None
@@ -126,9 +130,23 @@ class PlannerThread:
         """``fn(*args)`` on the planner thread; its result or its exception."""
         return self._submit(_Work(fn=functools.partial(fn, *args), warm_up=warm_up))
 
-    def propose(self, agent: Agent, request: ProposalRequest, warm_up: bool = False) -> Proposal:
-        key = shape_key(agent, request) if self.merge and merges(agent) and not warm_up else None
-        return self._submit(_Work(agent=agent, request=request, merge_key=key, warm_up=warm_up))
+    def propose(self, agent: Agent, request: ProposalRequest) -> Proposal:
+        key = shape_key(agent, request) if self.merge and merges(agent) else None
+        return self._submit(_Work(agent=agent, request=request, merge_key=key))
+
+    @contextlib.contextmanager
+    def arriving(self) -> Iterator[None]:
+        """Around a request's work before its proposal is queued (reading the campaign):
+        a batch waits for more only while some request is on its way, so a lone request
+        does not wait at all."""
+        with self._lock:
+            self._arriving += 1
+        try:
+            yield
+        finally:
+            with self._lock:
+                self._arriving -= 1
+                self._lock.notify_all()
 
     def _submit(self, work: _Work) -> Any:
         if threading.current_thread() is self._thread:  # a call from inside a call
@@ -141,6 +159,7 @@ class PlannerThread:
                     )
                     self._thread.start()
                 (self._warm_ups if work.warm_up else self._queue).append(work)
+                self.submitted += 1
                 self._lock.notify_all()
             work.done.wait()
         if work.error is not None:
@@ -174,7 +193,7 @@ class PlannerThread:
                 self._queue.remove(work)
                 batch.append(work)
             remaining = deadline - time.monotonic()
-            if len(batch) == self.max_batch or remaining <= 0:
+            if len(batch) == self.max_batch or remaining <= 0 or not self._arriving:
                 return batch
             self._lock.wait(remaining)
 
@@ -186,7 +205,7 @@ class PlannerThread:
                 batch[0].finish(err)
             return
         agent = batch[0].agent
-        results = _run(agent, [w.request for w in batch], record=not batch[0].warm_up)
+        results = _run(agent, [w.request for w in batch])
         self.served.append(len(batch))
         for work, result in zip(batch, results, strict=True):
             work.finish(result)
@@ -200,13 +219,19 @@ class PlannerThread:
         return self._warm_up
 
     def _run_warm_up(self, agents: list[Agent]) -> None:
+        """One proposal per agent and shape; with merging on, also the merged batch sizes
+        a merging agent compiles for (powers of two up to ``max_batch``)."""
         for agent, request in warm_up_requests(agents, self):
-            if self._stopping.is_set():
-                return
-            try:
-                self.propose(agent, request, warm_up=True)
-            except Exception:
-                log.exception("warm-up of agent %s failed", agent.id)
+            sizes = [1]
+            if self.merge and merges(agent):
+                sizes += [1 << k for k in range(1, self.max_batch.bit_length())]
+            for size in sizes:
+                if self._stopping.is_set():
+                    return
+                try:
+                    self.call(agent.propose_many, [request] * size, warm_up=True)
+                except Exception:
+                    log.exception("warm-up of agent %s failed", agent.id)
 
     def stop(self) -> None:
         """Ends the warm-up, then the thread once the queue is empty; a later call starts
@@ -218,11 +243,9 @@ class PlannerThread:
             self._lock.notify_all()
 
 
-def _run(
-    agent: Agent, requests: list[ProposalRequest], record: bool = True
-) -> list[Proposal | BaseException]:
+def _run(agent: Agent, requests: list[ProposalRequest]) -> list[Proposal | BaseException]:
     """One ``propose_many`` call; if it fails, each request alone, so one bad request (an
-    exhausted pool, say) fails only itself. ``record``: into the planner metrics."""
+    exhausted pool, say) fails only itself."""
     start = time.perf_counter()
     try:
         proposals: list[Proposal | BaseException] = list(agent.propose_many(requests))
@@ -235,9 +258,7 @@ def _run(
                 proposals.append(agent.propose(*request))
             except Exception as single_err:
                 proposals.append(single_err)
-    if record:
-        seconds = time.perf_counter() - start
-        metrics.observe_plan(agent.id, sum(r.count for r in requests), seconds)
+    metrics.observe_plan(agent.id, sum(r.count for r in requests), time.perf_counter() - start)
     return proposals
 
 
@@ -301,6 +322,12 @@ def run(fn: Callable[..., T], *args: Any) -> T:
     """``fn(*args)`` on the planner thread: every agent computation outside ``plan``
     (belief updates, summaries) goes through here."""
     return _planner.call(fn, *args)
+
+
+def arriving() -> contextlib.AbstractContextManager[None]:
+    """Announces a proposal request before it reads what it plans from (see
+    ``PlannerThread.arriving``)."""
+    return _planner.arriving()
 
 
 def plan(

@@ -42,15 +42,23 @@ def _request(agent, space, n: int, seed: int, count: int = 1) -> ProposalRequest
     )
 
 
-def _submit_together(planner: executor.PlannerThread, agent, requests) -> list[Proposal]:
-    results: list[Proposal | None] = [None] * len(requests)
+def _submit_together(planner: executor.PlannerThread, agent, requests) -> list:
+    """Each request's proposal (or its ValueError), all submitted at once."""
+    results: list = [None] * len(requests)
 
     def one(i: int) -> None:
-        results[i] = planner.propose(agent, requests[i])
+        try:
+            results[i] = planner.propose(agent, requests[i])
+        except ValueError as err:
+            results[i] = err
 
     threads = [threading.Thread(target=one, args=(i,)) for i in range(len(requests))]
-    for thread in threads:
-        thread.start()
+    before = planner.submitted
+    with planner.arriving():  # as requests reading their campaigns: batches wait for them
+        for thread in threads:
+            thread.start()
+        while planner.submitted < before + len(requests) and any(t.is_alive() for t in threads):
+            threading.Event().wait(0.001)
     for thread in threads:
         thread.join()
     return results
@@ -106,6 +114,26 @@ def test_a_lone_request_is_served_alone(merge):
     assert list(planner.served) == [1]
 
 
+def test_a_batch_waits_only_while_a_request_is_arriving():
+    agent = GPExpectedImprovement()
+    first, second = _request(agent, BOX, 3, 0), _request(agent, BOX, 3, 1)
+    planner = executor.PlannerThread(merge=True, max_wait_s=3600.0, max_batch=8)
+    planner.propose(agent, first)  # nobody arriving: served at once despite the bound
+    assert list(planner.served) == [1]
+    threads = [
+        threading.Thread(target=planner.propose, args=(agent, request))
+        for request in (first, second)
+    ]
+    with planner.arriving():  # some request is still reading its campaign
+        for thread in threads:
+            thread.start()
+            threading.Event().wait(0.2)
+            assert thread.is_alive()  # its batch waits for the arriving one
+    for thread in threads:
+        thread.join()
+    assert list(planner.served) == [1, 2]
+
+
 def test_agents_without_propose_many_are_served_one_by_one():
     agent = RandomAgent()
     requests = [_request(agent, BOX, 3, seed) for seed in range(3)]
@@ -120,22 +148,7 @@ def test_a_failing_request_fails_alone():
     one_left = good._replace(key=executor.planning_key(1, 6), excluded=np.arange(40) > 0)
     nothing_left = good._replace(excluded=np.ones(40, bool))
     planner = executor.PlannerThread(merge=True, max_wait_s=120.0, max_batch=3)
-    results: dict[int, object] = {}
-
-    def one(i, request):
-        try:
-            results[i] = planner.propose(agent, request)
-        except ValueError as err:
-            results[i] = err
-
-    threads = [
-        threading.Thread(target=one, args=item)
-        for item in enumerate([good, one_left, nothing_left])
-    ]
-    for thread in threads:
-        thread.start()
-    for thread in threads:
-        thread.join()
+    results = _submit_together(planner, agent, [good, one_left, nothing_left])
     assert isinstance(results[0], Proposal) and isinstance(results[1], Proposal)
     assert results[1].candidate_index.tolist() == [0]
     assert isinstance(results[2], ValueError)
