@@ -7,7 +7,9 @@ start with and without the persistent compilation cache, against a real ``basil 
   observations), each sending single proposals back to back and cancelling each proposed
   experiment (so every request plans the same shape); p50/p99 of the proposal requests and
   throughput (proposals per second of wall time, cancels included). The server is restarted
-  with ``BASIL_MERGE_PROPOSALS`` off and on; a warm-up round precedes every measurement.
+  with ``BASIL_MERGE_PROPOSALS`` off and on; each time the load waits until the server's
+  warm-up is done (``basil_warm_up_running`` is 0), and a warm-up round of requests
+  precedes every measurement.
 - Cold start: time from spawning ``basil serve`` (warm-up off) to the answer of the first
   proposal on an existing campaign, once with an empty compilation cache, once with the
   cache that first run filled.
@@ -63,15 +65,33 @@ def _seeded_campaign(client: BasilClient, agent: str, seed: int) -> str:
     return cid
 
 
-def _planner_batches(server: ServerProcess) -> tuple[float, float]:
-    """(planner calls, experiments planned) so far, from the server's ``/metrics``."""
+def _samples(server: ServerProcess) -> dict[str, float]:
+    """The server's ``/metrics``, summed over labels per sample name."""
     text = httpx.get(f"{server.base_url}/metrics", timeout=30.0).text
-    totals = {"basil_planner_batch_size_count": 0.0, "basil_planner_batch_size_sum": 0.0}
+    totals: dict[str, float] = {}
     for family in text_string_to_metric_families(text):
         for sample in family.samples:
-            if sample.name in totals:
-                totals[sample.name] += sample.value
-    return totals["basil_planner_batch_size_count"], totals["basil_planner_batch_size_sum"]
+            totals[sample.name] = totals.get(sample.name, 0.0) + sample.value
+    return totals
+
+
+def _wait_for_warm_up(server: ServerProcess, timeout_s: float = 900.0) -> float:
+    """Seconds until the server's warm-up has compiled every hosted agent."""
+    start = time.perf_counter()
+    while _samples(server).get("basil_warm_up_running", 0.0) > 0:
+        if time.perf_counter() - start > timeout_s:
+            raise TimeoutError("the server's warm-up did not finish")
+        time.sleep(0.5)
+    return time.perf_counter() - start
+
+
+def _planner_batches(server: ServerProcess) -> tuple[float, float]:
+    """(planner calls, experiments planned) so far, from the server's ``/metrics``."""
+    totals = _samples(server)
+    return (
+        totals.get("basil_planner_batch_size_count", 0.0),
+        totals.get("basil_planner_batch_size_sum", 0.0),
+    )
 
 
 def _load(server: ServerProcess, campaigns: list[str], repeats: int) -> dict:
@@ -113,6 +133,7 @@ def load_runs(root: Path, agent: str, repeats: int, console: Console) -> list[di
     for merge in (False, True):
         env = {"BASIL_MERGE_PROPOSALS": str(merge).lower(), "BASIL_WARM_UP": "true"}
         with ServerProcess(data_dir, env=env) as server:
+            console.log(f"merge={merge}: warm-up took {_wait_for_warm_up(server):.1f} s more")
             with BasilClient(server.base_url, server.admin_key, timeout=120.0) as admin:
                 existing = [c["id"] for c in admin.iter_campaigns()]
                 campaigns = existing or [_seeded_campaign(admin, agent, s)

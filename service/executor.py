@@ -219,6 +219,14 @@ class PlannerThread:
         return self._warm_up
 
     def _run_warm_up(self, agents: list[Agent]) -> None:
+        """The warm-up thread; ``basil_warm_up_running`` is 1 while it runs."""
+        metrics.WARM_UP.set(1)
+        try:
+            self._warm_up_all(agents)
+        finally:
+            metrics.WARM_UP.set(0)
+
+    def _warm_up_all(self, agents: list[Agent]) -> None:
         """One proposal per agent and shape; with merging on, also the merged batch sizes
         a merging agent compiles for (powers of two up to ``max_batch``)."""
         for agent, request in warm_up_requests(agents, self):

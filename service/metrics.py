@@ -21,6 +21,7 @@ from prometheus_client import (
     CONTENT_TYPE_LATEST,
     CollectorRegistry,
     Counter,
+    Gauge,
     Histogram,
     generate_latest,
 )
@@ -76,6 +77,12 @@ OBSERVATIONS = Counter(
     "basil_observations_ingested",
     "observations appended to the log (not counting idempotent replays)",
     ["outcome"],
+    registry=PROCESS_REGISTRY,
+)
+
+WARM_UP = Gauge(
+    "basil_warm_up_running",
+    "1 while the planner warm-up is still compiling the hosted agents, else 0",
     registry=PROCESS_REGISTRY,
 )
 
@@ -165,6 +172,7 @@ def app_registry(db: Database) -> CollectorRegistry:
         COMPILE_SECONDS,
         COMPILE_CACHE_HITS,
         OBSERVATIONS,
+        WARM_UP,
     ):
         registry.register(collector)
     registry.register(JobQueueCollector(db))

@@ -84,6 +84,7 @@ def test_prod_metrics_move_with_a_campaign(client):
     # Ingestion counts the first post only: the idempotent replay writes nothing.
     assert moved("basil_observations_ingested_total", outcome="completed") == 2
     assert moved("basil_observations_ingested_total", outcome="failed") == 1
+    assert ("basil_warm_up_running", ()) in after
     for status in ("queued", "running"):
         assert value(after, "basil_jobs", status=status) == 0
         assert ("basil_job_oldest_age_seconds", (("status", status),)) in after
