@@ -5,8 +5,9 @@ need; each part is a method, called with ``net.apply(params, ..., method="name")
 Unbatched shapes below (``vmap`` adds batch axes):
 
 - ``encode_step(carry, action [A], outcome [], state [S], reset [])`` -> ``(carry, belief)``
-  consumes the previous action and its outcome together with the current state and returns
-  the belief ``b_q(M | phi_t)`` used to choose the next action;
+  consumes the previous action and its outcome together with the current state (embedded
+  apart, then optionally mixed by one MLP, ``mix_widths``) and returns the belief
+  ``b_q(M | phi_t)`` used to choose the next action;
 - ``encode(carry, actions [T, A], outcomes [T], states [T, S], resets [T])`` is the same over
   a window, resets included, in one scan;
 - ``policy(latent [L], state [S])`` -> box ``Gaussian`` (pre-tanh) or categorical logits [A];
@@ -50,6 +51,11 @@ class NetworkConfig:
     latent_dim: int = 32
     embed_widths: tuple[int, ...] = (128, 64, 32)
     head_widths: tuple[int, ...] = (128, 64, 32)
+    # An MLP over the joined embeddings before the sequence model (() = none, the source's
+    # layout). The recurrence is linear in its input, so without it the summary of the
+    # history is a sum of separate action and outcome terms and cannot count the outcomes
+    # of each action (a bandit's per-arm successes).
+    mix_widths: tuple[int, ...] = ()
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)
@@ -57,8 +63,9 @@ class NetworkConfig:
     @classmethod
     def from_json(cls, data: dict) -> NetworkConfig:
         data = dict(data)
-        for name in ("embed_widths", "head_widths"):
-            data[name] = tuple(data[name])
+        for name in ("embed_widths", "head_widths", "mix_widths"):
+            if name in data:
+                data[name] = tuple(data[name])
         return cls(**data)
 
 
@@ -80,6 +87,7 @@ class BeliefAgentNet(nn.Module):
         self.embed_action = MLP(c.embed_widths)
         self.embed_outcome = MLP(c.embed_widths)
         self.embed_state = MLP(c.embed_widths)
+        self.mix_inputs = MLP(c.mix_widths)
         self.sequence_model = _sequence_model(c)
         self.belief_head = nn.Dense(2 * c.latent_dim)
         if c.action_kind == "box":
@@ -92,7 +100,7 @@ class BeliefAgentNet(nn.Module):
         self.candidate_head = ScalarHead(c.head_widths)
 
     def _inputs(self, action, outcome, state):
-        return jnp.concatenate(
+        joined = jnp.concatenate(
             [
                 self.embed_action(action),
                 self.embed_outcome(outcome[..., None]),
@@ -100,6 +108,7 @@ class BeliefAgentNet(nn.Module):
             ],
             axis=-1,
         )
+        return self.mix_inputs(joined)
 
     def _belief(self, hidden: jax.Array) -> Gaussian:
         mean, log_std = jnp.split(self.belief_head(hidden), 2, axis=-1)

@@ -1,5 +1,6 @@
-"""Acting from hyper-states: belief-SMC planning (or the bare policy prior) and held-out
-regret. Shared by training, evaluation and the hosted agents."""
+"""Acting from hyper-states: belief-SMC planning (or the bare policy prior), held-out
+regret, and the bandit belief's gap to the exact posterior. Shared by training, evaluation
+and the hosted agents."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ import jax.numpy as jnp
 from agents.planning.smc import SMCConfig, run_smc
 from agents.training.belief_model import BeliefPlanning, HyperState
 from agents.training.tasks import Group, TaskFamily, reward_for, standardise
+from simulators import bandit as bandit_module
 
 
 class Decision(NamedTuple):
@@ -138,6 +140,49 @@ def held_out_regret(
     simple = best[:, None] - jax.lax.cummax(values, axis=1)
     cumulative = jnp.cumsum(best[:, None] - values, axis=1)
     return Regret(simple, cumulative, rewards.sum(axis=0))
+
+
+@functools.partial(jax.jit, static_argnames=("planning", "samples"))
+def bandit_belief_gap(
+    planning: BeliefPlanning, params, task_keys: jax.Array, key: jax.Array, samples: int = 16
+) -> jax.Array:
+    """Mean absolute gap [G, T] between the learned predictive P(y = 1 | arm, history) and the
+    exact Beta(1, 1) posterior predictive (successes + 1) / (pulls + 2), averaged over the
+    arms of each group and one campaign per task key, before each of the ``horizon`` pulls.
+    Arms are pulled uniformly at random, so every arm's history is probed."""
+    family = planning.family
+    n, arms = task_keys.shape[0], family.action_dim
+    one_hots = jnp.eye(arms)
+
+    def predictive(hyper, pred_key):
+        keys = jax.random.split(pred_key, arms)
+        moments = functools.partial(planning.predictive_moments, samples=samples)
+        return jax.vmap(moments, (None, 0, None, 0))(params, keys, hyper, one_hots)[0]
+
+    gaps = []
+    for g, group in enumerate(family.groups):
+        tasks = jax.vmap(group.env.sample_task)(task_keys)
+        probability = jax.vmap(bandit_module.arm_means)(tasks)  # [n, k]
+        hyper = jax.vmap(lambda _, g=group: planning.initial(params, g, 0.0))(jnp.arange(n))
+        mask = group.mask(arms)
+
+        def one_step(carry, step_key, group=group, probability=probability, mask=mask):
+            hyper, successes, pulls = carry
+            arm_key, outcome_key, pred_key = jax.random.split(step_key, 3)
+            exact = (successes + 1.0) / (pulls + 2.0)
+            learned = jax.vmap(predictive)(hyper, jax.random.split(pred_key, n))
+            gap = jnp.sum(jnp.abs(learned - exact) * mask, axis=-1) / group.size
+            arm = jax.random.randint(arm_key, (n,), 0, group.size)
+            outcome = jax.random.bernoulli(outcome_key, probability[jnp.arange(n), arm])
+            pulled = jax.nn.one_hot(arm, arms)
+            outcome = outcome.astype(jnp.float32)
+            hyper = jax.vmap(planning.absorb, (None, 0, 0, 0))(params, hyper, pulled, outcome)
+            return (hyper, successes + pulled * outcome[:, None], pulls + pulled), gap.mean()
+
+        counts = jnp.zeros((n, arms))
+        steps = jax.random.split(jax.random.fold_in(key, g), family.horizon)
+        gaps.append(jax.lax.scan(one_step, (hyper, counts, counts), steps)[1])
+    return jnp.stack(gaps)
 
 
 OOD_WINDOW = 5  # recent observations the OOD score averages over

@@ -7,10 +7,10 @@ as ``app.command("train")(train)`` or call it with parsed options:
 
 Files written (``out_dir`` defaults to ``agents/checkpoints/``):
 ``<agent>.msgpack`` (network config + parameters, flax msgpack, ~1 MB) and ``<agent>.json``
-(the model card: command, seed, prior, hyperparameters, wall time, metrics, date, and the
-outcome statistics the hosted agent needs). A resumable training state (parameters,
-optimiser, buffer, streams) goes to ``<work_dir>/<agent>.state`` after every evaluation;
-``resume=True`` continues from it.
+(the model card: command, seed, prior, hyperparameters, wall time, metrics, date, the
+outcome statistics the hosted agent needs, and for Bernoulli bandits the belief's gap to the
+exact posterior). A resumable training state (parameters, optimiser, buffer, streams) goes
+to ``<work_dir>/<agent>.state`` after every evaluation; ``resume=True`` continues from it.
 """
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from agents.networks.model import NetworkConfig, params_to_bytes
 from agents.training.acting import (
     OOD_WINDOW,
+    bandit_belief_gap,
     campaign_cells,
     held_out_regret,
     surprise,
@@ -55,16 +56,30 @@ CPU_NETWORK = dict(
 def preset(agent: str, particles: int, depth: int) -> tuple[TaskFamily, VariBAsEDConfig, dict]:
     """The task family, training settings and network overrides of a shipped agent."""
     if agent == "varibased-bandit":
+        # Every segment is one whole task (unroll = horizon, a one-segment buffer), so each
+        # window is encoded from its task's reset rather than a stale cached carry, and 47 of
+        # its positions feed the loss; 64 streams, because the belief learns per task seen.
+        # The KL weight is 100x below Table 4.1: at 0.01 the
+        # belief collapsed onto its prior (the per-step information in a Bernoulli outcome is
+        # a few hundredths of a nat). The value loss is down-weighted because returns reach
+        # 50 reward units and its noise swamped the shared state embedding.
         config = VariBAsEDConfig(
-            envs_per_group=4,
+            envs_per_group=16,
             unroll=50,
             updates_per_iteration=8,
             batch_windows=32,
-            buffer_age=8,
+            burn_in=0,
+            unroll_window=47,
+            decode_window=4,
+            buffer_age=1,
             particles=particles,
             depth=depth,
+            value_coef=0.05,
+            entropy_coef=3e-3,
+            kl_coef=1e-4,
+            explore=0.1,
         )
-        return bandit_family(), config, CPU_NETWORK
+        return bandit_family(), config, CPU_NETWORK | {"mix_widths": (64,)}
     if agent == "varibased":
         config = VariBAsEDConfig(
             envs_per_group=2,
@@ -198,9 +213,21 @@ def train(
     checkpoint.write_bytes(params_to_bytes(net_config, state.params))
     if not held_out:
         held_out = evaluate(alg, state.params, eval_tasks)
+    call = dict(
+        agent=agent,
+        steps=steps,
+        seed=seed,
+        minutes=minutes,
+        particles=particles,
+        depth=depth,
+        eval_every=eval_every,
+        eval_tasks=eval_tasks,
+        resume=resume,
+    )
     card = {
         "agent": agent,
         "command": " ".join(sys.argv),
+        "call": "train(" + ", ".join(f"{k}={v!r}" for k, v in call.items()) + ")",
         "seed": seed,
         "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "prior": family.to_json(),
@@ -216,9 +243,25 @@ def train(
         "learning_curve": history[:: max(1, len(history) // 50)],
         "ood_statistics": ood_statistics(alg, state.params),
     }
+    if family.outcome_kind == "bernoulli":
+        card["belief_gap"] = belief_gap(alg, state.params)
     (out_dir / f"{agent}.json").write_text(json.dumps(card, indent=2) + "\n")
     console.print(f"wrote {checkpoint} ({checkpoint.stat().st_size / 1e6:.2f} MB), {wall:.0f} s")
     return checkpoint
+
+
+def belief_gap(alg: VariBAsED, params, tasks: int = 64, seed: int = HELD_OUT_SEED) -> dict:
+    """Per group, the mean absolute gap between the learned and the exact Beta(1, 1)
+    posterior predictive along random-pull campaigns (``acting.bandit_belief_gap``)."""
+    task_keys = jax.random.split(jax.random.key(seed + 31), tasks)
+    gap = np.asarray(bandit_belief_gap(alg.planning, params, task_keys, jax.random.key(seed)))
+    return {
+        "tasks": tasks,
+        "mean_abs_gap": {
+            f"{g.prior}-{g.size}": round(float(v), 5)
+            for g, v in zip(alg.family.groups, gap.mean(axis=1), strict=True)
+        },
+    }
 
 
 def ood_statistics(alg: VariBAsED, params, tasks: int = 64, seed: int = HELD_OUT_SEED) -> dict:

@@ -4,22 +4,32 @@ One outer iteration (``iterate``, one jit call) does:
 
 1. ``rollout``: ``unroll`` steps of every parallel environment (vmapped simulators, one
    vmap per group of the ``TaskFamily``). At each step the planner runs from the current
-   hyper-state ``(s_t, phi_t)``, the action is a sample of its root policy ``qhat*``, the
-   simulator answers, and ``phi`` absorbs the outcome. A finished task is replaced by a
-   fresh one and only then is the belief reset.
+   hyper-state ``(s_t, phi_t)``, the action is a sample of its root policy ``qhat*`` (or,
+   with probability ``explore``, a uniform action), the simulator answers, and ``phi``
+   absorbs the outcome. A finished task is replaced by a fresh one and only then is the
+   belief reset.
 2. TD(lambda) returns over the segment (bootstrapped with the planner values), mixed with
    the planner's own value estimate, become the value targets; the segment, with the
    cached carries, goes into the circular buffer.
 3. ``updates_per_iteration`` AdamW steps on windows of ``burn_in + unroll_window +
-   decode_window - 1`` consecutive transitions, each unrolled from its cached carry.
+   decode_window - 1`` consecutive transitions, each unrolled from its cached carry (a
+   window that starts at a task start, as every window does when ``unroll`` equals the
+   horizon and the buffer holds one segment, is encoded from the reset, not the cache).
 
 The loss of one window (``window_loss``), at the ``unroll_window`` positions after the
 burn-in, is Eq. 4.11:
 ``c_v/2 (Vhat - V(s, sg[M]))^2 - c_pi sum_k qhat_k log pi(a_k | s, sg[M])
-- c_b [sum_{decode} log p(y, s' | s, a, M) + log pi_sg[theta](a | s, M) - kl KL(b_t || b_prior)]``
+- c_b [sum_{decode} log p(y | s, a, M) - kl KL(b_t || b_prior)]``
 with ``M ~ b_q(phi_t)`` reparameterised, ``b_prior`` the belief of the cached carry (or the
 standard normal once the window crossed a task start), and the decoded transitions those of
 the same task from ``t`` on (so the decoders learn the predictive the planner uses).
+
+The ELBO decodes outcomes only, where Eq. 4.11 also decodes next states and actions: here the
+state (step, best so far, mode, mask) is task-independent and advanced exactly by
+``tasks.advance``, and the actions are the agent's own choices from the history, so neither
+carries information about ``M``. Decoding them only added gradient noise into the belief
+(the deterministic state term, with its log-std at the clip floor, dominated the loss); the
+bandit belief trained with them predicted ~0.47 for every arm and history.
 """
 
 from __future__ import annotations
@@ -82,6 +92,9 @@ class VariBAsEDConfig:
     learning_rate: float = 3e-3
     weight_decay: float = 1e-6
     acting: Literal["planner", "prior"] = "planner"  # "prior": sample pi (no search)
+    # Behaviour: with this probability a uniform action of the task's frame replaces the
+    # sample of qhat*, so the belief also sees outcomes of actions the policy has given up.
+    explore: float = 0.0
 
     @property
     def window(self) -> int:
@@ -110,7 +123,6 @@ class Transition(NamedTuple):
     action: jax.Array  # [A] a_t in the network frame
     outcome: jax.Array  # y_t, standardised
     reward: jax.Array
-    next_features: jax.Array  # [S]
     task_end: jax.Array
     atoms: jax.Array  # [K, A] root atoms of qhat*
     probs: jax.Array  # [K] qhat* over the atoms
@@ -239,7 +251,6 @@ class VariBAsED:
             jnp.zeros((a,)),
             zero,
             zero,
-            one.features,
             jnp.array(False),
             jnp.zeros((k, a)),
             jnp.zeros((k,)),
@@ -248,6 +259,18 @@ class VariBAsED:
         )
 
     # --- acting -----------------------------------------------------------------------
+    def _explore(self, key, action_vec, mask):
+        """Replace each stream's action [N, A] by a uniform one with probability ``explore``."""
+        n = action_vec.shape[0]
+        coin_key, action_key = jax.random.split(key)
+        if self.family.action_kind == "box":
+            uniform = jax.random.uniform(action_key, action_vec.shape) * mask
+        else:
+            arms = jax.random.categorical(action_key, masked_logits(jnp.zeros_like(mask), mask))
+            uniform = jax.nn.one_hot(arms, self.family.action_dim)
+        replace = jax.random.bernoulli(coin_key, self.config.explore, (n, 1))
+        return jnp.where(replace, uniform, action_vec)
+
     def _env_step(self, key, streams: Streams, action_vec):
         """Step every group's simulators: standardised outcomes [N] and noise-free raw ones."""
         n = self.config.envs_per_group
@@ -299,7 +322,7 @@ class VariBAsED:
         """``unroll`` steps of all streams: (streams, transitions [N, U], bootstrap [N])."""
 
         def one_step(streams, step_key):
-            act_key, env_key, fresh_key = jax.random.split(step_key, 3)
+            act_key, explore_key, env_key, fresh_key = jax.random.split(step_key, 4)
             decision = act(
                 self.planning,
                 self.config.smc(),
@@ -309,10 +332,11 @@ class VariBAsED:
                 search=self.config.acting == "planner",
             )
             action_vec, atoms, probs, value = decision
+            action_vec = self._explore(explore_key, action_vec, streams.hyper.features.mask)
             outcome, env_states = self._env_step(env_key, streams, action_vec)
             reward = jax.vmap(reward_for)(streams.hyper.features, outcome)
             streams_after = streams._replace(env_states=env_states)
-            new_streams, absorbed, task_end = self._advance_streams(
+            new_streams, _, task_end = self._advance_streams(
                 params, fresh_key, streams_after, action_vec, outcome
             )
             last = streams.last_input
@@ -326,7 +350,6 @@ class VariBAsED:
                 action_vec,
                 outcome,
                 reward,
-                jax.vmap(lambda f: feature_vector(f, self.family.horizon))(absorbed.features),
                 task_end,
                 atoms,
                 probs,
@@ -395,7 +418,6 @@ class VariBAsED:
         task_index = jnp.cumsum(window.reset)  # transitions with equal index share a task
         cached_prior = jax.tree.map(lambda x: x[0], window.prior)
         no_prior = standard_normal(self.net_config.latent_dim)
-        frozen = jax.lax.stop_gradient(params)
 
         def at_position(p, position_key):
             belief = jax.tree.map(lambda x: x[p], beliefs)
@@ -420,12 +442,7 @@ class VariBAsED:
                 def one(q):
                     s, a = window.features[q], window.action[q]
                     y_dist = self.net.apply(params, latent, s, a, method="outcome")
-                    s_dist = self.net.apply(params, latent, s, a, method="next_state")
-                    return (
-                        self._outcome_log_prob(y_dist, window.outcome[q])
-                        + jnp.sum(gaussian_log_prob(s_dist, window.next_features[q]))
-                        + self._policy_log_prob(frozen, latent, s, a)
-                    )
+                    return self._outcome_log_prob(y_dist, window.outcome[q])
 
                 return jnp.sum(jax.vmap(one)(decode) * same_task)
 

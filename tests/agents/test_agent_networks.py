@@ -136,3 +136,15 @@ def test_gaussian_kl_is_zero_only_for_equal_beliefs():
     assert float(gaussian_kl(p, p)) == pytest.approx(0.0, abs=1e-6)
     expected = 0.5 * 0.25 + 0.5 * (np.exp(-2.0) - 1.0 + 2.0)
     assert float(gaussian_kl(p, q)) == pytest.approx(expected, rel=1e-5)
+
+
+def test_input_mixing_is_optional_and_old_configs_load_without_it():
+    base = NetworkConfig("categorical", 3, state_dim=6, num_layers=1, features=8)
+    old = base.to_json()
+    del old["mix_widths"]  # a model card written before the field existed
+    assert NetworkConfig.from_json(old) == base
+    plain = init_params(base, jax.random.key(0))["params"]
+    mixed_config = NetworkConfig("categorical", 3, 6, num_layers=1, features=8, mix_widths=(16,))
+    mixed = init_params(mixed_config, jax.random.key(0))["params"]
+    assert "mix_inputs" not in plain and "mix_inputs" in mixed
+    assert NetworkConfig.from_json(mixed_config.to_json()) == mixed_config

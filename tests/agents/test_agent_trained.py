@@ -98,11 +98,6 @@ def test_three_arm_bandit_campaign(bandit_agent):
     assert batch.points.shape == (2, 3)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="the shipped varibased-bandit checkpoint (22 min on a shared CPU) predicts ~0.47 for "
-    "every arm: its belief does not yet separate arms; retrain, then drop this marker",
-)
 def test_bandit_belief_tracks_successes(bandit_agent):
     """After many successes on arm a and failures on arm b, the predictive ranks them."""
     agent = bandit_agent

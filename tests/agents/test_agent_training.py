@@ -1,6 +1,7 @@
 """VariBAsED training: tiny runs whose losses fall, fixed shapes, targets, reward modes, resume."""
 
 import dataclasses
+import json
 import types
 
 import jax
@@ -8,12 +9,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from agents.networks.model import NetworkConfig
+from agents.networks.model import BeliefAgentNet, NetworkConfig, params_from_bytes
 from agents.training import buffer as replay
-from agents.training.tasks import Features, advance, bandit_family, reward_for
-from agents.training.train import load_state, save_state
+from agents.training.acting import bandit_belief_gap
+from agents.training.belief_model import BeliefPlanning
+from agents.training.tasks import Features, advance, bandit_family, family_from_json, reward_for
+from agents.training.train import CHECKPOINTS, load_state, save_state
 from agents.training.varibased import VariBAsED, VariBAsEDConfig
 
+GAP_BOUND = 0.17  # shipped: 0.09 (k=2) to 0.15 (k=5); the collapsed belief it replaced: 0.2
 TINY_NET = dict(features=8, state_size=4, num_layers=1, embed_widths=(16,), head_widths=(16,))
 TINY = VariBAsEDConfig(
     envs_per_group=2,
@@ -75,6 +79,23 @@ def test_tasks_restart_with_a_reset_exactly_at_the_horizon(bandit_run):
     assert np.all(arms < k)
 
 
+def test_exploration_replaces_actions_by_uniform_active_arms():
+    family = bandit_family(arms=(2, 4), horizon=10)
+    net = NetworkConfig(family.action_kind, family.action_dim, family.state_dim, **TINY_NET)
+    n = 4000
+    chosen = jax.nn.one_hot(jnp.zeros(n, jnp.int32), family.action_dim)  # always arm 0
+    mask = jnp.arange(family.action_dim) < jnp.where(jnp.arange(n) < n // 2, 2, 4)[:, None]
+    mask = mask.astype(jnp.float32)
+    for explore in (0.0, 0.5, 1.0):
+        alg = VariBAsED(net, family, dataclasses.replace(TINY, explore=explore))
+        arms = np.asarray(alg._explore(jax.random.key(3), chosen, mask).argmax(-1))
+        two, four = arms[: n // 2], arms[n // 2 :]
+        assert two.max() <= 1 and four.max() <= 3  # only the task's own arms
+        # arm 0 is kept with probability 1 - explore and drawn with probability explore / k
+        assert np.mean(two == 1) == pytest.approx(explore / 2, abs=0.03)
+        assert np.mean(four == 3) == pytest.approx(explore / 4, abs=0.03)
+
+
 def test_value_targets_are_td_lambda_returns_mixed_with_planner_values():
     family = bandit_family(arms=(2,), horizon=3)
     net = NetworkConfig(family.action_kind, family.action_dim, family.state_dim, **TINY_NET)
@@ -120,3 +141,21 @@ def test_training_state_round_trip_resumes_identically(bandit_run, tmp_path):
     next_a, metrics_a = alg.iterate(state)
     next_b, metrics_b = alg.iterate(restored)
     np.testing.assert_allclose(metrics_a.loss, metrics_b.loss, rtol=1e-6)
+
+
+def test_shipped_bandit_belief_tracks_the_exact_beta_posterior():
+    """The shipped varibased-bandit's predictive P(y = 1 | arm, history) against the exact
+    Beta(1, 1) posterior predictive (s + 1) / (n + 2), along random-pull campaigns of every
+    k it serves (held-out task keys). A belief that ignores the history (the checkpoint this
+    replaced predicted ~0.47 everywhere) has a gap of ~0.2."""
+    weights, card = CHECKPOINTS / "varibased-bandit.msgpack", CHECKPOINTS / "varibased-bandit.json"
+    if not (weights.exists() and card.exists()):
+        pytest.skip("no shipped varibased-bandit checkpoint")
+    config, params = params_from_bytes(weights.read_bytes())
+    family = family_from_json(json.loads(card.read_text())["prior"])
+    planning = BeliefPlanning(BeliefAgentNet(config), family)
+    task_keys = jax.random.split(jax.random.key(2024), 32)
+    gap = np.asarray(bandit_belief_gap(planning, params, task_keys, jax.random.key(7)))
+    assert gap.shape == (len(family.groups), family.horizon)
+    assert gap[:, 0].max() < 0.05  # before any pull every arm is a coin flip
+    assert gap.mean() < GAP_BOUND
