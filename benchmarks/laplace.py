@@ -30,6 +30,7 @@ from scipy import stats as scipy_stats
 from agents.trained.rl2 import CHECKPOINT, RL2Agent, trace_campaigns, windowed_nll
 from agents.training.rl2 import held_out_campaigns
 from agents.training.tasks import TaskFamily
+from benchmarks.plots import DPI
 from benchmarks.stats import bootstrap_interval
 
 VARIANTS = {"markov (sum Sigma, k=1)": ("markov", 1), "stationary (k=10)": ("stationary", 10)}
@@ -141,7 +142,7 @@ def plot(results: dict, path: Path) -> None:
     axes[0].legend(fontsize=8)
     fig.suptitle("rl2 belief diagnostics on held-out fourier campaigns (99% BCa)")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=DPI)
     plt.close(fig)
 
 
