@@ -114,6 +114,18 @@ def configure_belief(belief: Belief, horizon: int, reward: str) -> tuple[Belief,
     return belief, takes_reward
 
 
+def requested_reward_mode(belief: Belief, trained_modes: tuple[str, ...]) -> str | None:
+    """The mode to re-initialise a trained agent's belief in, when ``configure_belief`` set a
+    ``reward`` key that the belief's ``best_found`` flag does not match yet; ``None`` once the
+    campaign has observations (the mode is fixed from then on) or when nothing changed."""
+    if int(belief["t"]) != 0:
+        return None
+    wanted = str(belief.get("reward", "")) == "best_found" and "best_found" in trained_modes
+    if wanted == bool(belief["best_found"]):
+        return None
+    return "best_found" if wanted else "cumulative"
+
+
 def dumps_belief(belief: Belief) -> bytes:
     """Serialise a belief for a snapshot (npz: portable, no pickle)."""
     buffer = io.BytesIO()

@@ -34,7 +34,14 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from agents.base import Agent, Belief, BeliefSummary, PlanningBudget, Proposal
+from agents.base import (
+    Agent,
+    Belief,
+    BeliefSummary,
+    PlanningBudget,
+    Proposal,
+    requested_reward_mode,
+)
 from agents.belief import laplace
 from agents.networks.heads import (
     Gaussian,
@@ -50,7 +57,7 @@ from agents.training.rl2 import CHECKPOINT_DIR, Campaigns, load_checkpoint, roll
 from agents.training.tasks import Features, Group, TaskFamily, feature_vector
 
 CHECKPOINT = CHECKPOINT_DIR / "rl2.msgpack"
-BELIEF_LAYOUT = "b2"  # b2: fixed-size NLL ring buffer
+BELIEF_LAYOUT = "b3"  # b2: fixed-size NLL ring buffer; b3: the campaign's ``reward`` key
 _EDGE = 1e-3  # pool candidates on the box faces are scored just inside them
 OOD_WINDOW = 5  # observations the OOD score averages over
 
@@ -118,7 +125,7 @@ class RL2Agent(Agent):
         # a tenth of the update's budget.
         self._initial = jax.jit(partial(self._initial_fn, self.params), static_argnums=0)
         self._update = jax.jit(partial(self._update_belief_fn, self.params))
-        self._hyper = jax.jit(lambda belief: self._unpack(belief).hyper)
+        self._hyper_of = jax.jit(lambda belief: self._unpack(belief).hyper)
         self._act = jax.jit(partial(self._act_fn, self.params))
         self._fantasise = jax.jit(partial(self._fantasise_fn, self.params))
         self._pool_scores = jax.jit(partial(self._pool_scores_fn, self.params))
@@ -212,7 +219,20 @@ class RL2Agent(Agent):
         reward: Literal["best_found", "cumulative"] = "best_found",
     ) -> Belief:
         best_found = float(reward == "best_found" and "best_found" in self.family.reward_modes)
-        return jax.device_get(self._initial(self.group(space), jnp.float32(best_found)))
+        belief = jax.device_get(self._initial(self.group(space), jnp.float32(best_found)))
+        return {**belief, "reward": np.array("best_found" if best_found else "cumulative")}
+
+    def hyper_state(self, space: DesignSpace, belief: Belief) -> HyperState:
+        """The planner's hyper-state of a campaign belief."""
+        return self._hyper_of(self._arrays(space, belief))
+
+    def _arrays(self, space: DesignSpace, belief: Belief) -> Belief:
+        """The numeric belief the compiled functions take, in the campaign's reward mode (a
+        ``reward`` key set after ``init_belief`` re-initialises a belief with no data)."""
+        mode = requested_reward_mode(belief, self.family.reward_modes)
+        if mode is not None:
+            belief = self.init_belief(space, 0, mode)
+        return {k: v for k, v in belief.items() if k != "reward"}
 
     # --- update -------------------------------------------------------------------------
     def _absorb_fn(self, params, hyper: HyperState, lap, action_vec, outcome, key):
@@ -239,7 +259,9 @@ class RL2Agent(Agent):
     def update(self, space: DesignSpace, belief: Belief, x: np.ndarray, y: float) -> Belief:
         g = self.group(space)
         outcome = np.float32((float(y) - g.outcome_mean) / g.outcome_std)
-        return jax.device_get(self._update(belief, self.action_vector(space, x), outcome))
+        arrays = self._arrays(space, belief)
+        new = jax.device_get(self._update(arrays, self.action_vector(space, x), outcome))
+        return {**new, "reward": np.array("best_found" if new["best_found"] else "cumulative")}
 
     # --- propose ------------------------------------------------------------------------
     def _act_fn(self, params, hyper: HyperState, key):
@@ -268,7 +290,7 @@ class RL2Agent(Agent):
         key: jax.Array,
         excluded: np.ndarray | None = None,
     ) -> Proposal:
-        hyper = self._hyper(belief)
+        hyper = self.hyper_state(space, belief)
         fantasy_key, act_key = jax.random.split(key)
         pending = self.action_vector(space, np.asarray(pending).reshape(-1, space.frame_dim))
         for x, k in zip(pending, jax.random.split(fantasy_key, len(pending)), strict=True):
@@ -314,7 +336,9 @@ class RL2Agent(Agent):
     def summarize(self, space: DesignSpace, belief: Belief, query: np.ndarray) -> BeliefSummary:
         query = np.asarray(query, np.float32).reshape(-1, space.frame_dim)
         mean, std, entropy, kl = jax.device_get(
-            self._summary(belief, self.action_vector(space, query), jax.random.key(0))
+            self._summary(
+                self._arrays(space, belief), self.action_vector(space, query), jax.random.key(0)
+            )
         )
         g = self.group(space)
         step = int(belief["t"])

@@ -26,7 +26,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from agents.base import Agent, Belief, BeliefSummary, PlanningBudget, Proposal
+from agents.base import (
+    Agent,
+    Belief,
+    BeliefSummary,
+    PlanningBudget,
+    Proposal,
+    requested_reward_mode,
+)
 from agents.networks.heads import Gaussian, box_log_prob, gaussian_entropy, gaussian_kl
 from agents.networks.model import BeliefAgentNet, initial_carry, params_from_bytes
 from agents.planning.model import Model
@@ -160,11 +167,8 @@ class _Trained(Agent):
     def _synced(self, space: DesignSpace, belief: Belief) -> Belief:
         """Honour a ``reward`` key changed before the first observation (the harness and
         the service set the campaign's reward mode after ``init_belief``)."""
-        wanted = str(belief.get("reward", "")) == "best_found"
-        wanted = wanted and "best_found" in self.family.reward_modes
-        if int(belief["t"]) == 0 and wanted != bool(belief["best_found"]):
-            return self.init_belief(space, 0, "best_found" if wanted else "cumulative")
-        return belief
+        mode = requested_reward_mode(belief, self.family.reward_modes)
+        return belief if mode is None else self.init_belief(space, 0, mode)
 
     # --- update -------------------------------------------------------------------------
     def _update_fn(self, params, belief: dict, action_vec, outcome):

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from agents.base import PlanningBudget, dumps_belief, loads_belief
+from agents.base import PlanningBudget, configure_belief, dumps_belief, loads_belief
 from agents.belief import laplace
 from agents.space import DesignSpace
 from agents.trained.rl2 import RL2Agent, calibrate
@@ -220,7 +220,7 @@ def test_hosted_agent_ood_score_averages_the_recent_predictive_nll(trained):
         outcome = jnp.float32((y - g.outcome_mean) / g.outcome_std)
         action = jnp.asarray(agent.action_vector(space, x))
         log_prob = agent.planning.predictive_log_prob(
-            agent.params, jax.random.key(t), agent._hyper(belief), action, outcome
+            agent.params, jax.random.key(t), agent.hyper_state(space, belief), action, outcome
         )
         nlls.append(-float(log_prob))
         belief = agent.update(space, belief, x, y)
@@ -270,7 +270,7 @@ def test_agent_precision_increment_matches_finite_differences(trained):
     before = agent.update(space, agent.init_belief(space, 0), np.array([0.3]), 0.2)
     x, y = np.array([0.8]), -0.4
     after = agent.update(space, before, x, y)
-    hyper = agent._hyper(after)
+    hyper = agent.hyper_state(space, after)
     phi = np.asarray(agent._codec.to_phi(hyper.carry), np.float64)
     g = agent.group(space)
     u = np.concatenate([
@@ -293,3 +293,21 @@ def test_agent_precision_increment_matches_finite_differences(trained):
     assert laplace.entropy(
         laplace.GaussianBelief(after["mean"], after["precision"])
     ) < laplace.entropy(laplace.GaussianBelief(before["mean"], before["precision"]))
+
+
+@pytest.mark.parametrize("mode", ["cumulative", "best_found"])
+def test_hosted_agent_takes_the_campaign_reward_mode(trained, mode):
+    """A ``reward`` key set after ``init_belief`` (as the service and the harness do) picks
+    the mode the first update runs in, and the mode then stays fixed."""
+    agent = RL2Agent(trained[0])
+    space = _space(1)
+    other = "best_found" if mode == "cumulative" else "cumulative"
+    belief, takes = configure_belief(agent.init_belief(space, 0, reward=other), 20, mode)
+    assert takes
+    belief = agent.update(space, belief, np.array([0.4]), 0.3)
+    assert str(belief["reward"]) == mode
+    assert float(belief["best_found"]) == float(mode == "best_found")
+    later, _ = configure_belief(belief, 20, other)
+    assert float(agent.update(space, later, np.array([0.6]), 0.1)["best_found"]) == float(
+        mode == "best_found"
+    )
