@@ -240,7 +240,7 @@ def train(
         "device": jax.devices()[0].device_kind,
         "final_losses": history[-1] if history else {},
         "held_out": {"seed": HELD_OUT_SEED, "tasks_per_cell": eval_tasks, "regret": held_out},
-        "learning_curve": history[:: max(1, len(history) // 50)],
+        "learning_curve": _learning_curve(history),
         "ood_statistics": ood_statistics(alg, state.params),
     }
     if family.outcome_kind == "bernoulli":
@@ -248,6 +248,17 @@ def train(
     (out_dir / f"{agent}.json").write_text(json.dumps(card, indent=2) + "\n")
     console.print(f"wrote {checkpoint} ({checkpoint.stat().st_size / 1e6:.2f} MB), {wall:.0f} s")
     return checkpoint
+
+
+def _learning_curve(history: list[dict], points: int = 50) -> list[dict]:
+    """About ``points`` training records, evenly spaced, and every record that carries a
+    held-out evaluation (thinning alone would drop most of those)."""
+    stride = max(1, len(history) // points)
+    return [
+        record
+        for i, record in enumerate(history)
+        if i % stride == 0 or "held_out_cumulative_regret" in record
+    ]
 
 
 def belief_gap(alg: VariBAsED, params, tasks: int = 64, seed: int = HELD_OUT_SEED) -> dict:

@@ -14,7 +14,7 @@ from agents.training import buffer as replay
 from agents.training.acting import bandit_belief_gap
 from agents.training.belief_model import BeliefPlanning
 from agents.training.tasks import Features, advance, bandit_family, family_from_json, reward_for
-from agents.training.train import CHECKPOINTS, load_state, save_state
+from agents.training.train import CHECKPOINTS, _learning_curve, load_state, save_state
 from agents.training.varibased import VariBAsED, VariBAsEDConfig
 
 GAP_BOUND = 0.17  # shipped: 0.09 (k=2) to 0.15 (k=5); the collapsed belief it replaced: 0.2
@@ -159,3 +159,15 @@ def test_shipped_bandit_belief_tracks_the_exact_beta_posterior():
     assert gap.shape == (len(family.groups), family.horizon)
     assert gap[:, 0].max() < 0.05  # before any pull every arm is a coin flip
     assert gap.mean() < GAP_BOUND
+
+
+def test_learning_curve_keeps_every_held_out_record():
+    """Thinning the history to ~50 points must not drop the evaluations (every 20th)."""
+    history = [{"iteration": i + 1} for i in range(1000)]
+    for record in history[19::20]:
+        record["held_out_cumulative_regret"] = 1.0
+    curve = _learning_curve(history)
+    evaluated = [r for r in curve if "held_out_cumulative_regret" in r]
+    assert len(evaluated) == 50
+    assert len(curve) < 120
+    assert [r["iteration"] for r in curve] == sorted(r["iteration"] for r in curve)
