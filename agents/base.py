@@ -114,6 +114,11 @@ def configure_belief(belief: Belief, horizon: int, reward: str) -> tuple[Belief,
     return belief, takes_reward
 
 
+def padded_to_power_of_two(items: list) -> list:
+    """Padded by repeating the last, so that merged calls compile for a few sizes only."""
+    return items + items[-1:] * ((1 << (len(items) - 1).bit_length()) - len(items))
+
+
 def requested_reward_mode(belief: Belief, trained_modes: tuple[str, ...]) -> str | None:
     """The mode to re-initialise a trained agent's belief in, when ``configure_belief`` set a
     ``reward`` key that the belief's ``best_found`` flag does not match yet; ``None`` once the

@@ -44,6 +44,7 @@ from agents.base import (
     PlanningBudget,
     Proposal,
     ProposalRequest,
+    padded_to_power_of_two,
 )
 from agents.baselines import acquisition, gp_model
 from agents.baselines.gp_model import GPData, GPParams, GPPosterior
@@ -237,9 +238,9 @@ class GPAgent(Agent):
             box = [p for p in searches if not p.request.space.is_pool]
             for group in _groups(box, lambda p: p.post.data.x.shape):
                 relaxed = _first_ascents(
-                    _padded_to_power_of_two([p.post for p in group]),
-                    _padded_to_power_of_two([_incumbent(p.request.belief) for p in group]),
-                    _padded_to_power_of_two([p.request.key for p in group]),
+                    padded_to_power_of_two([p.post for p in group]),
+                    padded_to_power_of_two([_incumbent(p.request.belief) for p in group]),
+                    padded_to_power_of_two([p.request.key for p in group]),
                     self.kind,
                     self.beta,
                 )
@@ -394,11 +395,6 @@ class GPAgent(Agent):
 
 def _incumbent(belief: Belief) -> np.ndarray:
     return belief["x"][np.argmax(belief["y"])]
-
-
-def _padded_to_power_of_two(items: list) -> list:
-    """Padded by repeating the last, so that merged calls compile for a few sizes only."""
-    return items + items[-1:] * ((1 << (len(items) - 1).bit_length()) - len(items))
 
 
 @partial(jax.jit, static_argnames=("kind",))

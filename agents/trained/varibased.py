@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import functools
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
 
@@ -32,6 +33,8 @@ from agents.base import (
     BeliefSummary,
     PlanningBudget,
     Proposal,
+    ProposalRequest,
+    padded_to_power_of_two,
     requested_reward_mode,
 )
 from agents.networks.heads import Gaussian, box_log_prob, gaussian_entropy, gaussian_kl
@@ -52,6 +55,19 @@ def checkpoint_paths(name: str, directory: Path = CHECKPOINTS) -> tuple[Path, Pa
 
 def available(name: str, directory: Path = CHECKPOINTS) -> bool:
     return all(p.exists() for p in checkpoint_paths(name, directory))
+
+
+@dataclass
+class _Plan:
+    """One proposal request between the merged first search and the rest of its batch."""
+
+    request: ProposalRequest
+    config: SMCConfig
+    hyper: HyperState
+    plan_key: jax.Array
+    choose_keys: list[jax.Array]
+    fantasy_keys: list[jax.Array]
+    first_action: np.ndarray | None = None
 
 
 def smc_config(budget: PlanningBudget) -> SMCConfig:
@@ -202,10 +218,20 @@ class _Trained(Agent):
         outcome = self.planning.sample_outcome(outcome_key, dist)
         return self.planning.absorb(params, hyper, action_vec, outcome)
 
-    @functools.partial(jax.jit, static_argnums=(0, 1))
-    def _plan_box(self, config: SMCConfig, params, key, hyper):
+    def _box_action(self, config: SMCConfig, params, key, hyper):
         out = run_smc(params, key, hyper, model=self.planning.model, config=config)
         return self.planning.action_vector(out.root_actions[jnp.argmax(out.root_probs)])
+
+    @functools.partial(jax.jit, static_argnums=(0, 1))
+    def _plan_box(self, config: SMCConfig, params, key, hyper):
+        return self._box_action(config, params, key, hyper)
+
+    @functools.partial(jax.jit, static_argnums=(0, 1))
+    def _plan_boxes(self, config: SMCConfig, params, keys, hypers):
+        """``_plan_box`` vmapped over campaigns: one compiled search for a merged batch."""
+        return jax.vmap(lambda key, hyper: self._box_action(config, params, key, hyper))(
+            keys, hypers
+        )
 
     @functools.partial(jax.jit, static_argnums=(0, 1))
     def _plan_pool(self, config: SMCConfig, params, key, hyper):
@@ -223,7 +249,34 @@ class _Trained(Agent):
         key: jax.Array,
         excluded: np.ndarray | None = None,
     ) -> Proposal:
-        config = smc_config(budget)
+        request = ProposalRequest(space, belief, pending, count, budget, key, excluded)
+        return self.propose_many([request])[0]
+
+    def propose_many(self, requests: list[ProposalRequest]) -> list[Proposal]:
+        """The first batch item of every box campaign with the same planner budget comes from
+        one vmapped search (``_plan_boxes``, padded to a power of two so merged calls compile
+        for a few sizes); each campaign's keys are its own, so a merged proposal is the one
+        a lone ``propose`` plans."""
+        plans = [self._plan(request) for request in requests]
+        box = [p for p in plans if not p.request.space.is_pool]
+        by_config: dict[SMCConfig, list[_Plan]] = {}
+        for plan in box:
+            by_config.setdefault(plan.config, []).append(plan)
+        for config, group in by_config.items():
+            stack = lambda items: jax.tree.map(lambda *x: jnp.stack(x), *items)
+            actions = self._plan_boxes(
+                config,
+                self.params,
+                stack(padded_to_power_of_two([p.choose_keys[0] for p in group])),
+                stack(padded_to_power_of_two([p.hyper for p in group])),
+            )
+            for plan, action in zip(group, np.asarray(actions), strict=False):
+                plan.first_action = action
+        return [self._finish(plan) for plan in plans]
+
+    def _plan(self, request: ProposalRequest) -> _Plan:
+        """The campaign's hyper-state with its pending experiments fantasised, and its keys."""
+        space, belief, pending, count, budget, key, _ = request
         hyper = self._hyper(self._synced(space, belief))
         fantasy_key, plan_key = jax.random.split(key)
         pending = np.asarray(pending, np.float32).reshape(-1, space.frame_dim)
@@ -231,15 +284,30 @@ class _Trained(Agent):
             hyper = self._fantasise(
                 self.params, hyper, jnp.asarray(self.action_vector(space, x)), k
             )
+        slot_keys = [jax.random.split(k) for k in jax.random.split(plan_key, count)]
+        return _Plan(
+            request, smc_config(budget), hyper, plan_key,
+            [k[0] for k in slot_keys], [k[1] for k in slot_keys],
+        )  # fmt: skip
+
+    def _finish(self, plan: _Plan) -> Proposal:
+        """The whole batch: each item is planned after the ones before it are fantasised."""
+        space, count, hyper = plan.request.space, plan.request.count, plan.hyper
         if space.is_pool:
-            return self._propose_pool(space, hyper, count, config, plan_key, excluded)
+            return self._propose_pool(
+                space, hyper, count, plan.config, plan.plan_key, plan.request.excluded
+            )
         points = []
-        for k in jax.random.split(plan_key, count):
-            choose_key, fantasy = jax.random.split(k)
-            action = self._plan_box(config, self.params, choose_key, hyper)
+        for slot in range(count):
+            action = plan.first_action if slot == 0 else None
+            if action is None:
+                action = self._plan_box(plan.config, self.params, plan.choose_keys[slot], hyper)
             points.append(self.frame_point(space, np.asarray(action)))
             hyper = self._fantasise(
-                self.params, hyper, jnp.asarray(self.action_vector(space, points[-1])), fantasy
+                self.params,
+                hyper,
+                jnp.asarray(self.action_vector(space, points[-1])),
+                plan.fantasy_keys[slot],
             )
         return Proposal(np.stack(points))
 

@@ -108,3 +108,30 @@ def test_bandit_belief_tracks_successes(bandit_agent):
         belief = agent.update(space, belief, np.eye(2)[1], 0.0)
     mean = agent.summarize(space, belief, np.eye(2)).mean
     assert mean[0] > mean[1] + 0.3
+
+
+def test_merged_proposals_equal_lone_ones(continuous_agent):
+    """``propose_many`` (one vmapped search for every campaign's first item) returns what
+    each campaign's own ``propose`` returns, batches and pending experiments included."""
+    from agents.base import ProposalRequest
+
+    agent = continuous_agent
+    space = DesignSpace.build(
+        [{"name": f"x{i}", "type": "continuous", "low": 0.0, "high": 1.0} for i in range(2)]
+    )
+    rng = np.random.default_rng(0)
+    requests = []
+    for c in range(3):
+        belief = agent.init_belief(space, seed=c)
+        for _ in range(c + 1):
+            belief = agent.update(space, belief, rng.uniform(size=2), float(rng.normal()))
+        pending = rng.uniform(size=(1, 2)) if c == 1 else np.zeros((0, 2))
+        count = 2 if c == 2 else 1
+        requests.append(
+            ProposalRequest(space, belief, pending, count, SMALL, jax.random.key(10 + c))
+        )
+    merged = agent.propose_many(requests)
+    for request, proposal in zip(requests, merged, strict=True):
+        alone = agent.propose(*request)
+        assert proposal.points.shape == (request.count, 2)
+        np.testing.assert_allclose(proposal.points, alone.points, atol=1e-5)
