@@ -303,12 +303,13 @@ class _Trained(Agent):
             if action is None:
                 action = self._plan_box(plan.config, self.params, plan.choose_keys[slot], hyper)
             points.append(self.frame_point(space, np.asarray(action)))
-            hyper = self._fantasise(
-                self.params,
-                hyper,
-                jnp.asarray(self.action_vector(space, points[-1])),
-                plan.fantasy_keys[slot],
-            )
+            if slot + 1 < count:  # the last item's outcome conditions nothing
+                hyper = self._fantasise(
+                    self.params,
+                    hyper,
+                    jnp.asarray(self.action_vector(space, points[-1])),
+                    plan.fantasy_keys[slot],
+                )
         return Proposal(np.stack(points))
 
     def frame_point(self, space: DesignSpace, action: np.ndarray) -> np.ndarray:
