@@ -82,13 +82,13 @@ def openapi(
     typer.echo(f"wrote {output}")
 
 
-TRAINABLE = ("varibased", "varibased-bandit", "rl2")
+TRAINABLE = ("varibased", "varibased-bandit", "rl2", "rl2-gridworld")
 
 
 @app.command()
 def train(
     agent: str = typer.Option("varibased-bandit", help=f"one of {', '.join(TRAINABLE)}"),
-    steps: int = typer.Option(100_000, help="environment steps (rl2: PPO updates)"),
+    steps: int = typer.Option(100_000, help="environment steps (rl2, rl2-gridworld: PPO updates)"),
     seed: int = typer.Option(0, help="PRNG seed of initialisation and training tasks"),
     minutes: float = typer.Option(30.0, help="wall-clock limit"),
     particles: int = typer.Option(16, help="planner particles while acting (VariBAsED)"),
@@ -98,10 +98,11 @@ def train(
     """Train a shipped agent; writes its checkpoint and model card to agents/checkpoints/."""
     if agent not in TRAINABLE:
         raise typer.BadParameter(f"must be one of {list(TRAINABLE)}", param_hint="--agent")
-    if agent == "rl2":
-        from agents.training.rl2 import main as train_rl2
+    if agent in ("rl2", "rl2-gridworld"):
+        from agents.training import gridworld, rl2
 
-        train_rl2(["--updates", str(steps), "--seed", str(seed), "--minutes", str(minutes)])
+        module = rl2 if agent == "rl2" else gridworld
+        module.main(["--updates", str(steps), "--seed", str(seed), "--minutes", str(minutes)])
         return
     from agents.training.train import train as train_varibased
 
