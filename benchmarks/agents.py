@@ -9,7 +9,9 @@ Cells (held-out tasks: the harness draws them from seeds the training never used
   ``rl2[cumulative]`` when its model card lists that mode and the hosted agent takes the
   harness's reward setting) on the same tasks in ``cumulative`` mode;
 - bandit k in {2, 3, 5}, T in {10, 20, 50}: ``varibased-bandit`` against ``thompson``,
-  ``bayes-ucb`` and the exact Bayes-optimal DP (Bayes regret = DP value - expected reward).
+  ``bayes-ucb`` and the exact Bayes-optimal DP (Bayes regret = DP value - expected reward);
+- gridworld 5 x 5, 6 episodes: ``rl2-gridworld`` against the exact-belief explorer, random
+  moves and the known-goal oracle (``benchmarks.gridworld``).
 
 Every cell is one ``benchmarks.harness.run_benchmark`` call per reward mode (same tasks and
 keys for every agent, 99% BCa intervals from ``benchmarks.stats``); plots come from
@@ -33,6 +35,7 @@ from agents import registry
 from agents.base import configure_belief
 from agents.baselines import bayes_optimal
 from agents.space import DesignSpace
+from benchmarks import gridworld as grid
 from benchmarks.harness import DEFAULT_TASKS, QUICK_TASKS, results_table, run_benchmark
 from benchmarks.plots import held_out_points, plot_learning_curve, plot_simple_regret, stem
 
@@ -229,6 +232,7 @@ def main(
     quick: Annotated[bool, typer.Option(help=f"{QUICK_TASKS} tasks, first cells only")] = False,
     continuous: Annotated[bool, typer.Option(help="run the fourier/gp cells")] = True,
     bandits: Annotated[bool, typer.Option(help="run the bandit cells")] = True,
+    gridworld: Annotated[bool, typer.Option(help="run the gridworld cell")] = True,
     json_path: Annotated[Path, typer.Option("--json")] = Path("results/agents.json"),
     plots: Annotated[Path, typer.Option("--plots")] = Path("results/agents"),
 ) -> None:
@@ -250,10 +254,15 @@ def main(
             cell_rows = bandit_cell(arms, steps, tasks, console)
             rows += cell_rows
             console.print(results_table({"results": cell_rows, "confidence": 0.99}))
+    grid_rows = []
+    if gridworld and grid.CHECKPOINT.exists():
+        grid_rows = grid.gridworld_cell(tasks)
+        console.print(grid.results_table(grid_rows))
+        grid.plot_episode_returns(grid_rows, plots / "gridworld_episode_returns.png")
     for left_out in skipped:
         console.print(f"[yellow]no {left_out['agent']} row in {left_out['cell']}:[/yellow] "
                       f"{left_out['reason']}")  # fmt: skip
-    checks = targets(rows)
+    checks = targets(rows) + (grid.targets(grid_rows) if grid_rows else [])
     table = Table("cell", "target", "varibased", "reference", "met")
     for c in checks:
         table.add_row(
@@ -267,6 +276,7 @@ def main(
     curves = learning_curves(hosted, plots) if continuous else {}
     report = {
         "results": rows,
+        "gridworld": grid_rows,
         "targets": checks,
         "skipped": skipped,
         "learning_curves": curves,
