@@ -51,10 +51,16 @@ WARM_UP_OBSERVATIONS = (4, 12, 24)  # GP data buckets of 8, 16 and 32 rows
 T = TypeVar("T")
 
 
+@jax.jit
+def _key_of(low: jax.Array, high: jax.Array, version: jax.Array) -> jax.Array:
+    return jax.random.fold_in(jax.random.fold_in(jax.random.key(low), high), version)
+
+
 def planning_key(seed: int, version: int) -> jax.Array:
-    """A seeded campaign plans reproducibly: the key depends on its seed and version only."""
-    key = jax.random.key(seed % 2**32)
-    return jax.random.fold_in(jax.random.fold_in(key, seed // 2**32), version)
+    """A seeded campaign plans reproducibly: the key depends on its seed and version only.
+    One compiled call: the three eager ops it replaces cost 6% of the server's CPU under
+    load (py-spy)."""
+    return _key_of(np.uint32(seed % 2**32), np.uint32(seed // 2**32), np.uint32(version))
 
 
 def shape_key(agent: Agent, request: ProposalRequest) -> Hashable:

@@ -236,3 +236,16 @@ def test_the_compilation_cache_directory_gets_populated(tmp_path):
 def test_only_agents_with_their_own_propose_many_are_merged():
     assert executor.merges(GPExpectedImprovement()) and executor.merges(GPThompson())
     assert not executor.merges(RandomAgent())  # its default loop would only serialise
+
+
+@pytest.mark.parametrize("seed", [0, 7, 2**32 - 1, 2**40 + 3, 2**63 - 1])
+def test_planning_key_is_the_seed_and_version_folded_in(seed):
+    """The compiled key is bit for bit the eager one, so seeded campaigns keep their plans."""
+    for version in (0, 1, 10**6):
+        eager = jax.random.fold_in(
+            jax.random.fold_in(jax.random.key(seed % 2**32), seed // 2**32), version
+        )
+        np.testing.assert_array_equal(
+            jax.random.key_data(executor.planning_key(seed, version)),
+            jax.random.key_data(eager),
+        )
