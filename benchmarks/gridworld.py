@@ -18,7 +18,6 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import jax
-import matplotlib
 import numpy as np
 import typer
 from rich.console import Console
@@ -35,10 +34,8 @@ from agents.training.gridworld import (
     network_policy,
     play_many,
 )
+from benchmarks.plots import plt, save_figure  # pyplot on the file-only Agg backend
 from benchmarks.stats import mean_summary
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
 
 SEED = 20_261_213  # the evaluation's task seed (benchmarks.agents.SEED): never a training seed
 TARGET_SUCCESS, TARGET_LATER = 0.9, 0.9  # the first-episode and episodes 2-6 targets
@@ -128,11 +125,7 @@ def plot_laplace(diagnostics: dict[str, Any], time_limit: int, path: Path) -> Pa
     bottom.set_xlabel("step of the task (grey: time-limit episode ends)")
     top.set_title(f"rl2-gridworld post-hoc Laplace belief, {diagnostics['tasks']} tasks")
     top.legend(fontsize=8)
-    figure.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=80)
-    plt.close(figure)
-    return path
+    return save_figure(figure, path)
 
 
 def targets(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -177,11 +170,7 @@ def plot_episode_returns(rows: list[dict[str, Any]], path: Path) -> Path:
     axes.set_ylabel("return (mean, 99% BCa band)")
     axes.set_title(f"gridworld {rows[0]['size']}x{rows[0]['size']}, {rows[0]['tasks']} tasks")
     axes.legend(fontsize=8)
-    figure.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=80)
-    plt.close(figure)
-    return path
+    return save_figure(figure, path)
 
 
 def results_table(rows: list[dict[str, Any]]) -> Table:

@@ -30,7 +30,7 @@ from scipy import stats as scipy_stats
 from agents.trained.rl2 import CHECKPOINT, RL2Agent, trace_campaigns, windowed_nll
 from agents.training.rl2 import held_out_campaigns
 from agents.training.tasks import TaskFamily
-from benchmarks.plots import DPI
+from benchmarks.plots import plt, save_figure
 from benchmarks.stats import bootstrap_interval
 
 VARIANTS = {"markov (sum Sigma, k=1)": ("markov", 1), "stationary (k=10)": ("stationary", 10)}
@@ -121,11 +121,6 @@ def run(campaigns: int, out: Path, seed: int = 30_000) -> dict:
 
 
 def plot(results: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     lines = {**results["variants"], "VRNN head (learned)": results["vrnn_baseline"]}
     fig, axes = plt.subplots(2, 1, figsize=(6, 6), sharex=True)
     for ax, metric, label in zip(
@@ -141,9 +136,7 @@ def plot(results: dict, path: Path) -> None:
     axes[1].set_xlabel("observations t")
     axes[0].legend(fontsize=8)
     fig.suptitle("rl2 belief diagnostics on held-out fourier campaigns (99% BCa)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def main() -> None:

@@ -27,6 +27,15 @@ HELD_OUT_METRICS = (
 Row = dict[str, Any]
 
 
+def save_figure(figure, path: Path) -> Path:
+    """Lay out, write as a small PNG (parents made) and free the figure."""
+    figure.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=DPI)
+    plt.close(figure)
+    return path
+
+
 def _label(rows: Sequence[Row]) -> str:
     first = rows[0]
     size = f"K={first['arms']}" if first.get("arms") else f"D={first['dims']}"
@@ -53,10 +62,7 @@ def plot_simple_regret(rows: Sequence[Row], path: Path) -> Path:
     axes.set_ylabel("simple regret (median, 99% BCa band)")
     axes.set_title(_label(rows))
     axes.legend()
-    figure.tight_layout()
-    figure.savefig(path, dpi=DPI)
-    plt.close(figure)
-    return path
+    return save_figure(figure, path)
 
 
 def plot_latency(rows: Sequence[Row], path: Path) -> Path:
@@ -69,10 +75,7 @@ def plot_latency(rows: Sequence[Row], path: Path) -> Path:
     axes.set_yscale("log")
     axes.set_ylabel("seconds per proposal (median)")
     axes.set_title(_label(rows))
-    figure.tight_layout()
-    figure.savefig(path, dpi=DPI)
-    plt.close(figure)
-    return path
+    return save_figure(figure, path)
 
 
 def write_plots(rows: Sequence[Row], directory: Path) -> list[Path]:
@@ -117,7 +120,4 @@ def plot_learning_curve(agent: str, points: Sequence[dict[str, float]], path: Pa
     axes[0].set_ylabel("held-out regret")
     axes[0].legend()
     figure.suptitle(f"{agent}: learning curve on held-out tasks")
-    figure.tight_layout()
-    figure.savefig(path, dpi=DPI)
-    plt.close(figure)
-    return path
+    return save_figure(figure, path)
