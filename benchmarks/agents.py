@@ -151,8 +151,9 @@ def targets(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             out.append(
                 {
                     "cell": "bandit k=2 T=50",
+                    "agent": "varibased-bandit",
                     "target": "regret <= 1.05 x Bayes-optimal regret",
-                    "varibased": ours,
+                    "value": ours,
                     "reference": dp,
                     "met": dp is not None and ours <= 1.05 * dp,
                 }
@@ -167,8 +168,9 @@ def targets(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             out.append(
                 {
                     "cell": f"{prior} D={dims}",
+                    "agent": "varibased[cumulative]",
                     "target": "cum. regret <= 0.8 x best GP",
-                    "varibased": ours,
+                    "value": ours,
                     "reference": gp,
                     "met": ours <= 0.8 * gp,
                 }
@@ -178,8 +180,9 @@ def targets(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             out.append(
                 {
                     "cell": f"{prior} D={dims}",
+                    "agent": "varibased",
                     "target": "median simple regret@10 <= GP-EI",
-                    "varibased": ours,
+                    "value": ours,
                     "reference": ei,
                     "met": ours <= ei,
                 }
@@ -263,12 +266,13 @@ def main(
         console.print(f"[yellow]no {left_out['agent']} row in {left_out['cell']}:[/yellow] "
                       f"{left_out['reason']}")  # fmt: skip
     checks = targets(rows) + (grid.targets(grid_rows) if grid_rows else [])
-    table = Table("cell", "target", "varibased", "reference", "met")
+    table = Table("cell", "agent", "target", "value", "reference", "met")
     for c in checks:
         table.add_row(
             c["cell"],
+            c["agent"],
             c["target"],
-            f"{c['varibased']:.4f}",
+            f"{c['value']:.4f}",
             "-" if c["reference"] is None else f"{c['reference']:.4f}",
             str(c["met"]),
         )

@@ -56,9 +56,9 @@ def test_targets_compare_against_the_better_gp_and_gp_ei():
         _row("varibased[cumulative]", 0.35, 6.5),
     ]
     cumulative, simple = agents.targets(rows)
-    assert (cumulative["varibased"], cumulative["reference"]) == (6.5, 8.0)
+    assert (cumulative["value"], cumulative["reference"]) == (6.5, 8.0)
     assert not cumulative["met"]  # 6.5 > 0.8 x 8.0
-    assert (simple["varibased"], simple["reference"]) == (0.30, 0.25)
+    assert (simple["value"], simple["reference"]) == (0.30, 0.25)
     assert not simple["met"]
     rows[-1] = _row("varibased[cumulative]", 0.35, 6.0)
     assert agents.targets(rows)[0]["met"]
