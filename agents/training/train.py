@@ -6,7 +6,8 @@ as ``app.command("train")(train)`` or call it with parsed options:
     train(agent="varibased-bandit", steps=200_000, seed=0, minutes=30.0)
 
 Files written (``out_dir`` defaults to ``agents/checkpoints/``):
-``<agent>.msgpack`` (network config + parameters, flax msgpack, ~1 MB) and ``<agent>.json``
+``<agent>.msgpack`` (network config + the parameters of the evaluation with the lowest
+held-out regret, flax msgpack, ~1 MB) and ``<agent>.json``
 (the model card: command, seed, prior, hyperparameters, wall time, metrics, date, the
 outcome statistics the hosted agent needs, and for Bernoulli bandits the belief's gap to the
 exact posterior). A resumable training state (parameters, optimiser, buffer, streams) goes
@@ -21,6 +22,7 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import flax.serialization
 import jax
@@ -81,16 +83,27 @@ def preset(agent: str, particles: int, depth: int) -> tuple[TaskFamily, VariBAsE
         )
         return bandit_family(), config, CPU_NETWORK | {"mix_widths": (64,)}
     if agent == "varibased":
+        # The bandit's lessons, carried over: whole-task windows encoded from the reset
+        # (unroll = horizon, a one-segment buffer), 64 streams, mixed input embeddings (the
+        # summary must pair each design with its outcome), a small KL weight, a down-weighted
+        # value loss (returns reach tens of standardised units) and 10% uniform designs. The
+        # KL weight is 10x the bandit's: a Gaussian outcome carries more per step than a coin.
         config = VariBAsEDConfig(
-            envs_per_group=2,
+            envs_per_group=8,
             unroll=20,
             updates_per_iteration=8,
             batch_windows=32,
-            buffer_age=16,
+            burn_in=0,
+            unroll_window=17,
+            decode_window=4,
+            buffer_age=1,
             particles=particles,
             depth=depth,
+            value_coef=0.05,
+            kl_coef=1e-3,
+            explore=0.1,
         )
-        return continuous_family(), config, CPU_NETWORK
+        return continuous_family(), config, CPU_NETWORK | {"mix_widths": (64,)}
     raise ValueError(f"no training preset for agent {agent!r}; known: varibased, varibased-bandit")
 
 
@@ -112,6 +125,16 @@ def evaluate(alg: VariBAsED, params, tasks: int, seed: int = HELD_OUT_SEED) -> d
         }
         for (group, mode), s, c in zip(cells, simple, cumulative, strict=True)
     }
+
+
+class _Best(NamedTuple):
+    """The parameters shipped: held-out regret can fall, then rise again as training goes on
+    (the continuous varibased run of 2026-12-15 went 33.4 -> 29.7 -> 34.1)."""
+
+    regret: float
+    iteration: int
+    params: Any
+    held_out: dict
 
 
 def _mean_regret(results: dict) -> float:
@@ -161,6 +184,7 @@ def train(
     steps_per_iteration = alg.num_envs * config.unroll
     iterations = max(1, steps // steps_per_iteration)
     start, history, held_out = time.time(), [], {}
+    best: _Best | None = None
     columns = (
         TextColumn("[bold]{task.description}"),
         BarColumn(),
@@ -190,6 +214,11 @@ def train(
                 save_state(state_path, state)
                 held_out = evaluate(alg, state.params, eval_tasks)
                 record["held_out_cumulative_regret"] = _mean_regret(held_out)
+                if best is None or record["held_out_cumulative_regret"] < best.regret:
+                    best = _Best(
+                        record["held_out_cumulative_regret"], iteration + 1, state.params, held_out
+                    )
+                progress.console.print(json.dumps(record))  # a line per evaluation in logs
             losses = " ".join(
                 f"{k[:6]} {record[k]:.3g}"
                 for k in ("value_loss", "policy_loss", "log_likelihood", "kl")
@@ -209,10 +238,11 @@ def train(
     wall = time.time() - start
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    if best is None:
+        best = _Best(float("nan"), int(state.iteration), state.params,
+                     held_out or evaluate(alg, state.params, eval_tasks))  # fmt: skip
     checkpoint = out_dir / f"{agent}.msgpack"
-    checkpoint.write_bytes(params_to_bytes(net_config, state.params))
-    if not held_out:
-        held_out = evaluate(alg, state.params, eval_tasks)
+    checkpoint.write_bytes(params_to_bytes(net_config, best.params))
     call = dict(
         agent=agent,
         steps=steps,
@@ -239,12 +269,18 @@ def train(
         "iterations": int(state.iteration),
         "device": jax.devices()[0].device_kind,
         "final_losses": history[-1] if history else {},
-        "held_out": {"seed": HELD_OUT_SEED, "tasks_per_cell": eval_tasks, "regret": held_out},
+        "selected": {
+            "iteration": best.iteration,
+            "held_out_cumulative_regret": best.regret,
+            "rule": "the evaluation with the lowest mean held-out cumulative regret "
+            "(the training's held-out seed, never the benchmark's)",
+        },
+        "held_out": {"seed": HELD_OUT_SEED, "tasks_per_cell": eval_tasks, "regret": best.held_out},
         "learning_curve": _learning_curve(history),
-        "ood_statistics": ood_statistics(alg, state.params),
+        "ood_statistics": ood_statistics(alg, best.params),
     }
     if family.outcome_kind == "bernoulli":
-        card["belief_gap"] = belief_gap(alg, state.params)
+        card["belief_gap"] = belief_gap(alg, best.params)
     (out_dir / f"{agent}.json").write_text(json.dumps(card, indent=2) + "\n")
     console.print(f"wrote {checkpoint} ({checkpoint.stat().st_size / 1e6:.2f} MB), {wall:.0f} s")
     return checkpoint

@@ -171,3 +171,36 @@ def test_learning_curve_keeps_every_held_out_record():
     assert len(evaluated) == 50
     assert len(curve) < 120
     assert [r["iteration"] for r in curve] == sorted(r["iteration"] for r in curve)
+
+
+def test_train_ships_the_best_held_out_evaluation(tmp_path, monkeypatch):
+    """The checkpoint holds the parameters of the evaluation with the lowest held-out regret,
+    not the last iterate, and the model card says which iteration that was."""
+    from agents.networks.model import params_from_bytes as load_params
+    from agents.training import train as train_module
+
+    family = bandit_family(arms=(2,), horizon=10)
+    monkeypatch.setattr(
+        train_module, "preset", lambda agent, particles, depth: (family, TINY, TINY_NET)
+    )
+    scripted = iter([3.0, 1.0, 2.0])
+    seen = []
+
+    def scripted_evaluate(alg, params, tasks, seed=0):
+        seen.append(params)
+        return {"bandit-2-cumulative": {"simple_regret": 0.0, "cumulative_regret": next(scripted)}}
+
+    monkeypatch.setattr(train_module, "evaluate", scripted_evaluate)
+    steps_per_iteration = 2 * TINY.unroll  # envs_per_group x groups x unroll
+    path = train_module.train(
+        agent="varibased-bandit", steps=6 * steps_per_iteration, minutes=30.0, eval_every=2,
+        out_dir=tmp_path / "out", work_dir=tmp_path / "work",
+    )  # fmt: skip
+    card = json.loads(path.with_suffix(".json").read_text())
+    assert card["selected"]["iteration"] == 4
+    assert card["selected"]["held_out_cumulative_regret"] == 1.0
+    _, shipped = load_params(path.read_bytes())
+    for a, b in zip(jax.tree.leaves(shipped), jax.tree.leaves(seen[1]), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    pairs = zip(jax.tree.leaves(shipped), jax.tree.leaves(seen[2]), strict=True)
+    assert any(not np.array_equal(a, b) for a, b in pairs)
