@@ -65,9 +65,20 @@ class _Plan:
     config: SMCConfig
     hyper: HyperState
     plan_key: jax.Array
-    choose_keys: list[jax.Array]
-    fantasy_keys: list[jax.Array]
+    choose_keys: jax.Array  # [count] one per batch item: its search
+    fantasy_keys: jax.Array  # [count] and its fantasised outcome
+    first_choose_key: jax.Array  # choose_keys[0]
     first_action: np.ndarray | None = None
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _request_keys(key: jax.Array, count: int):
+    """A request's keys in one compiled call (the eager splits it replaces were a tenth of
+    the planner thread's time under load): pending fantasies, pool search, and per batch
+    item the search and the fantasy."""
+    fantasy_key, plan_key = jax.random.split(key)
+    slots = jax.vmap(jax.random.split)(jax.random.split(plan_key, count))
+    return fantasy_key, plan_key, slots[:, 0], slots[:, 1], slots[0, 0]
 
 
 def smc_config(budget: PlanningBudget) -> SMCConfig:
@@ -160,17 +171,19 @@ class _Trained(Agent):
         )
         return belief
 
-    def _hyper(self, belief: Belief) -> HyperState:
-        leaves = [jnp.asarray(belief[f"carry_{i}"]) for i in range(self._carry_tree.num_leaves)]
+    def _hyper(self, belief: Belief, as_array=jnp.asarray) -> HyperState:
+        """The planner's hyper-state of a belief; ``as_array=np.asarray`` keeps it on the host
+        (no device transfer per leaf) for stacking many campaigns at once."""
+        leaves = [as_array(belief[f"carry_{i}"]) for i in range(self._carry_tree.num_leaves)]
         features = Features(
-            jnp.asarray(belief["t"], jnp.int32),
-            jnp.asarray(belief["best"], jnp.float32),
-            jnp.asarray(belief["best_found"], jnp.float32),
-            jnp.asarray(belief["mask"], jnp.float32),
+            as_array(belief["t"], np.int32),
+            as_array(belief["best"], np.float32),
+            as_array(belief["best_found"], np.float32),
+            as_array(belief["mask"], np.float32),
         )
         carry = jax.tree.unflatten(self._carry_tree, leaves)
         return HyperState(
-            carry, Gaussian(jnp.asarray(belief["mean"]), jnp.asarray(belief["log_std"])), features
+            carry, Gaussian(as_array(belief["mean"]), as_array(belief["log_std"])), features
         )
 
     def init_belief(self, space: DesignSpace, seed: int, reward: str = "best_found") -> Belief:
@@ -263,12 +276,12 @@ class _Trained(Agent):
         for plan in box:
             by_config.setdefault(plan.config, []).append(plan)
         for config, group in by_config.items():
-            stack = lambda items: jax.tree.map(lambda *x: jnp.stack(x), *items)
+            hypers = padded_to_power_of_two([p.hyper for p in group])
             actions = self._plan_boxes(
                 config,
                 self.params,
-                stack(padded_to_power_of_two([p.choose_keys[0] for p in group])),
-                stack(padded_to_power_of_two([p.hyper for p in group])),
+                jnp.stack(padded_to_power_of_two([p.first_choose_key for p in group])),
+                jax.tree.map(lambda *x: np.stack(x), *hypers),  # host arrays: one transfer
             )
             for plan, action in zip(group, np.asarray(actions), strict=False):
                 plan.first_action = action
@@ -277,18 +290,16 @@ class _Trained(Agent):
     def _plan(self, request: ProposalRequest) -> _Plan:
         """The campaign's hyper-state with its pending experiments fantasised, and its keys."""
         space, belief, pending, count, budget, key, _ = request
-        hyper = self._hyper(self._synced(space, belief))
-        fantasy_key, plan_key = jax.random.split(key)
+        hyper = self._hyper(self._synced(space, belief), np.asarray)
+        fantasy_key, plan_key, choose_keys, fantasy_keys, first = _request_keys(key, count)
         pending = np.asarray(pending, np.float32).reshape(-1, space.frame_dim)
-        for x, k in zip(pending, jax.random.split(fantasy_key, max(len(pending), 1)), strict=False):
-            hyper = self._fantasise(
-                self.params, hyper, jnp.asarray(self.action_vector(space, x)), k
-            )
-        slot_keys = [jax.random.split(k) for k in jax.random.split(plan_key, count)]
-        return _Plan(
-            request, smc_config(budget), hyper, plan_key,
-            [k[0] for k in slot_keys], [k[1] for k in slot_keys],
-        )  # fmt: skip
+        if len(pending):
+            keys = jax.random.split(fantasy_key, len(pending))
+            for x, k in zip(pending, keys, strict=True):
+                hyper = self._fantasise(
+                    self.params, hyper, jnp.asarray(self.action_vector(space, x)), k
+                )
+        return _Plan(request, smc_config(budget), hyper, plan_key, choose_keys, fantasy_keys, first)
 
     def _finish(self, plan: _Plan) -> Proposal:
         """The whole batch: each item is planned after the ones before it are fantasised."""
