@@ -17,6 +17,7 @@ from typing import Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from agents.planning.belief_smc import Belief, BeliefModel, run_belief_smc
 from agents.planning.model import Params, State
@@ -58,17 +59,34 @@ def fantasise(
     return next_state, belief_model.update(params, phi, state, action, observation)
 
 
-def _fantasise_pending(params, key, belief_model, state, phi, pending, pending_mask, fill):
-    def absorb(carry, inputs):
-        state, phi = carry
-        item_key, action, live = inputs
-        advanced = fantasise(params, item_key, belief_model, state, phi, action, fill)
-        kept = jax.tree.map(lambda new, old: jnp.where(live, new, old), advanced, (state, phi))
-        return kept, None
+def absorb_live(step, carry, items: jax.Array, live: jax.Array, key: jax.Array):
+    """``carry`` after ``step(carry, item, key_i)`` for every row of ``items`` [P, ...] with
+    ``live`` set, in order, as one scan; the others (padding) leave it unchanged. Row i's
+    key is ``fold_in(key, i)``, so padding ``items`` to a longer length changes nothing."""
 
-    keys = jax.random.split(key, pending_mask.shape[0])
-    (state, phi), _ = jax.lax.scan(absorb, (state, phi), (keys, pending, pending_mask))
-    return state, phi
+    def body(carry, inputs):
+        index, item, alive = inputs
+        advanced = step(carry, item, jax.random.fold_in(key, index))
+        return jax.tree.map(lambda new, old: jnp.where(alive, new, old), advanced, carry), None
+
+    indices = jnp.arange(live.shape[0])
+    return jax.lax.scan(body, carry, (indices, items, live))[0]
+
+
+def padded_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``rows`` [P, ...] padded with zeros to the next power of two, and the live mask: a
+    scan over them compiles for a few lengths only, however many experiments are pending."""
+    size = 1 << max(len(rows) - 1, 0).bit_length()
+    padded = np.zeros((size, *rows.shape[1:]), rows.dtype)
+    padded[: len(rows)] = rows
+    return padded, np.arange(size) < len(rows)
+
+
+def _fantasise_pending(params, key, belief_model, state, phi, pending, pending_mask, fill):
+    def absorb(carry, action, item_key):
+        return fantasise(params, item_key, belief_model, *carry, action, fill)
+
+    return absorb_live(absorb, (state, phi), pending, pending_mask, key)
 
 
 @functools.partial(

@@ -51,6 +51,7 @@ from agents.networks.heads import (
     gaussian_log_prob,
 )
 from agents.networks.model import BeliefAgentNet, initial_carry
+from agents.planning.batch import absorb_live, padded_rows
 from agents.space import DesignSpace
 from agents.training.belief_model import BeliefPlanning, HyperState
 from agents.training.rl2 import CHECKPOINT_DIR, Campaigns, load_checkpoint, rollout
@@ -128,6 +129,7 @@ class RL2Agent(Agent):
         self._hyper_of = jax.jit(lambda belief: self._unpack(belief).hyper)
         self._act = jax.jit(partial(self._act_fn, self.params))
         self._fantasise = jax.jit(partial(self._fantasise_fn, self.params))
+        self._fantasise_all = jax.jit(partial(absorb_live, self._fantasise))
         self._pool_scores = jax.jit(partial(self._pool_scores_fn, self.params))
         self._summary = jax.jit(partial(self._summary_fn, self.params))
 
@@ -293,8 +295,8 @@ class RL2Agent(Agent):
         hyper = self.hyper_state(space, belief)
         fantasy_key, act_key = jax.random.split(key)
         pending = self.action_vector(space, np.asarray(pending).reshape(-1, space.frame_dim))
-        for x, k in zip(pending, jax.random.split(fantasy_key, len(pending)), strict=True):
-            hyper = self._fantasise(hyper, jnp.asarray(x), k)
+        if len(pending):
+            hyper = self._fantasise_all(hyper, *padded_rows(pending), fantasy_key)
         if space.is_pool:
             return self._propose_pool(space, hyper, count, act_key, excluded)
         points = []

@@ -20,6 +20,7 @@ from __future__ import annotations
 import functools
 import json
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import ClassVar
 
@@ -39,6 +40,7 @@ from agents.base import (
 )
 from agents.networks.heads import Gaussian, box_log_prob, gaussian_entropy, gaussian_kl
 from agents.networks.model import BeliefAgentNet, initial_carry, params_from_bytes
+from agents.planning.batch import absorb_live, padded_rows
 from agents.planning.model import Model
 from agents.planning.smc import SMCConfig, run_smc
 from agents.space import DesignSpace
@@ -136,6 +138,7 @@ class _Trained(Agent):
         self._initial = jax.jit(self.planning.initial, static_argnums=1)
         self._update = jax.jit(self._update_fn)
         self._fantasise = jax.jit(self._fantasise_fn)
+        self._fantasise_all = jax.jit(self._fantasise_all_fn)
         self._moments = jax.jit(self._moments_fn)
 
     # --- frame <-> network --------------------------------------------------------------
@@ -231,6 +234,10 @@ class _Trained(Agent):
         outcome = self.planning.sample_outcome(outcome_key, dist)
         return self.planning.absorb(params, hyper, action_vec, outcome)
 
+    def _fantasise_all_fn(self, params, hyper, actions, live, key):
+        """Every pending experiment fantasised in one compiled scan."""
+        return absorb_live(partial(self._fantasise_fn, params), hyper, actions, live, key)
+
     def _box_action(self, config: SMCConfig, params, key, hyper):
         out = run_smc(params, key, hyper, model=self.planning.model, config=config)
         return self.planning.action_vector(out.root_actions[jnp.argmax(out.root_probs)])
@@ -294,11 +301,8 @@ class _Trained(Agent):
         fantasy_key, plan_key, choose_keys, fantasy_keys, first = _request_keys(key, count)
         pending = np.asarray(pending, np.float32).reshape(-1, space.frame_dim)
         if len(pending):
-            keys = jax.random.split(fantasy_key, len(pending))
-            for x, k in zip(pending, keys, strict=True):
-                hyper = self._fantasise(
-                    self.params, hyper, jnp.asarray(self.action_vector(space, x)), k
-                )
+            actions, live = padded_rows(np.stack([self.action_vector(space, x) for x in pending]))
+            hyper = self._fantasise_all(self.params, hyper, actions, live, fantasy_key)
         return _Plan(request, smc_config(budget), hyper, plan_key, choose_keys, fantasy_keys, first)
 
     def _finish(self, plan: _Plan) -> Proposal:

@@ -135,3 +135,31 @@ def test_merged_proposals_equal_lone_ones(continuous_agent):
         alone = agent.propose(*request)
         assert proposal.points.shape == (request.count, 2)
         np.testing.assert_allclose(proposal.points, alone.points, atol=1e-5)
+
+
+def test_pending_experiments_are_fantasised_in_one_scan_as_one_by_one(continuous_agent):
+    """The planning state after the pending experiments (one compiled scan over them,
+    padded to a power of two) is the state of fantasising them one at a time."""
+    agent = continuous_agent
+    space = DesignSpace.build(
+        [{"name": f"x{i}", "type": "continuous", "low": 0.0, "high": 1.0} for i in range(2)]
+    )
+    belief = agent.update(space, agent.init_belief(space, seed=0), np.array([0.4, 0.6]), 0.3)
+    pending = np.random.default_rng(1).uniform(size=(3, 2))
+    key = jax.random.key(5)
+    request = (space, belief, pending, 1, SMALL, key)
+    from agents.base import ProposalRequest
+    from agents.trained.varibased import _request_keys
+
+    planned = agent._plan(ProposalRequest(*request)).hyper
+    fantasy_key = _request_keys(key, 1)[0]
+    expected = agent._hyper(belief)
+    for i, x in enumerate(pending):
+        expected = agent._fantasise(
+            agent.params,
+            expected,
+            agent.action_vector(space, x),
+            jax.random.fold_in(fantasy_key, i),
+        )
+    for got, want in zip(jax.tree.leaves(planned), jax.tree.leaves(expected), strict=True):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-6)

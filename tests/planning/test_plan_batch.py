@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from agents.planning.batch import propose_box, propose_pool
+from agents.planning.batch import absorb_live, padded_rows, propose_box, propose_pool
 from agents.planning.belief_smc import belief_config
 from tests.planning.plan_toys import (
     BanditState,
@@ -77,3 +77,24 @@ def test_pool_batch_never_reuses_or_proposes_excluded_members():
         # One observation per absorbed experiment: the pending arm 5 and the five chosen.
         np.testing.assert_allclose(out.phi.sum(), phi.sum() + 6)
         np.testing.assert_allclose(out.phi[5].sum(), 3.0)
+
+
+def test_absorb_live_is_the_loop_over_live_rows_whatever_the_padding():
+    def step(carry, item, key):  # order-dependent, key-dependent
+        total, count = carry
+        return 0.5 * total + item.sum() + jax.random.normal(key), count + 1
+
+    rows = np.arange(6.0, dtype=np.float32).reshape(3, 2)
+    key = jax.random.key(7)
+    carry = (jnp.float32(1.0), jnp.int32(0))
+    expected = carry
+    for i, row in enumerate(rows):
+        expected = step(expected, jnp.asarray(row), jax.random.fold_in(key, i))
+    padded, live = padded_rows(rows)
+    assert padded.shape == (4, 2) and live.tolist() == [True, True, True, False]
+    longer = np.concatenate([padded, np.full((4, 2), 99.0, np.float32)])
+    for items, mask in ((padded, live), (longer, np.concatenate([live, np.zeros(4, bool)]))):
+        total, count = jax.jit(absorb_live, static_argnums=0)(step, carry, items, mask, key)
+        np.testing.assert_allclose(total, expected[0], rtol=1e-6)
+        assert int(count) == 3
+    assert padded_rows(rows[:1])[0].shape == (1, 2)
