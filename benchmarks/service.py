@@ -5,12 +5,14 @@
 Measures, on SQLite and (with ``--postgres-url`` or ``BASIL_TEST_POSTGRES_URL``) PostgreSQL:
 - warm proposal latency p50/p99 per hosted agent, ``count`` 1 and 4, on a campaign holding
   ten observations (each proposal is cancelled afterwards, so every request plans the same
-  problem and no shape grows);
+  problem and no shape grows), and ``count`` 1 with 16 experiments left pending (which the
+  agent must fantasise first);
 - observation ingestion: throughput and per-request p50/p99 with 1, 8 and 32 concurrent
   clients, one observation per request, each client on its own campaign ("separate") and
   all clients on one campaign ("shared": every write then queues on that campaign's lock).
-Ratios compare each agent with ``random`` and each ingestion run with one client on the
-same database. Clients and server share this machine's cores.
+Ratios compare each agent with ``random`` (and the pending run with the same agent's run
+without pending experiments) and each ingestion run with one client on the same database.
+Clients and server share this machine's cores.
 """
 
 from __future__ import annotations
@@ -68,11 +70,18 @@ def _box_agents(client: BasilClient, only: list[str] | None) -> list[str]:
     return box
 
 
-def proposal_latency(client: BasilClient, agent: str, count: int, repeats: int) -> dict:
-    cid = _campaign(client, agent, f"latency {agent} {count}", 10 + repeats)
+LATENCY_RUNS = ((1, 0), (4, 0), (1, 16))  # (count, pending experiments)
+
+
+def proposal_latency(
+    client: BasilClient, agent: str, count: int, pending: int, repeats: int
+) -> dict:
+    cid = _campaign(client, agent, f"latency {agent} {count}", 10 + pending + repeats)
     seed = client.propose(cid, 10)["experiments"]
     client.observe(cid, [{"experiment_id": e["id"], "value": float(np.sin(7 * i))}
                          for i, e in enumerate(seed)])
+    if pending:
+        client.propose(cid, pending)  # left running: every measured request plans around them
     seconds = []
     for i in range(3 + repeats):  # three warm-up requests compile and fill caches
         start = time.perf_counter()
@@ -82,7 +91,8 @@ def proposal_latency(client: BasilClient, agent: str, count: int, repeats: int) 
             seconds.append(elapsed)
         for experiment in experiments:
             client.cancel_experiment(cid, experiment["id"])
-    return {"agent": agent, "count": count, "requests": repeats, **_percentiles(seconds)}
+    return {"agent": agent, "count": count, "pending": pending, "requests": repeats,
+            **_percentiles(seconds)}
 
 
 def ingestion(server: ServerProcess, clients: int, shared: bool, per_client: int) -> dict:
@@ -132,10 +142,11 @@ def run_backend(
         console.log(f"{backend}: server up at {server.base_url}")
         latency = []
         for agent in _box_agents(client, agents):
-            for count in (1, 4):
+            for count, pending in LATENCY_RUNS:
                 latency.append({"backend": backend,
-                                **proposal_latency(client, agent, count, repeats)})
-                console.log(f"{backend}: {agent} count {count}: {latency[-1]['p50_ms']:.1f} ms")
+                                **proposal_latency(client, agent, count, pending, repeats)})
+                console.log(f"{backend}: {agent} count {count}, {pending} pending: "
+                            f"{latency[-1]['p50_ms']:.1f} ms")
         ingest = []
         for clients, shared in ((1, False), (8, False), (32, False), (8, True), (32, True)):
             per_client = per_run // clients
@@ -146,11 +157,19 @@ def run_backend(
 
 
 def add_ratios(results: dict) -> None:
-    """Each agent's p50 over ``random``'s; each ingestion rate over one client's."""
-    for row in results["proposal_latency"]:
-        base = next((r for r in results["proposal_latency"] if r["agent"] == "random"
-                     and r["backend"] == row["backend"] and r["count"] == row["count"]), None)
-        row["p50_vs_random"] = row["p50_ms"] / base["p50_ms"] if base else None
+    """Each agent's p50 over ``random``'s, and over its own without pending experiments;
+    each ingestion rate over one client's."""
+    latency = results["proposal_latency"]
+
+    def p50(backend: str, agent: str, count: int, pending: int) -> float | None:
+        return next((r["p50_ms"] for r in latency if (r["backend"], r["agent"], r["count"],
+                     r["pending"]) == (backend, agent, count, pending)), None)
+
+    for row in latency:
+        base = p50(row["backend"], "random", row["count"], row["pending"])
+        row["p50_vs_random"] = row["p50_ms"] / base if base else None
+        alone = p50(row["backend"], row["agent"], row["count"], 0)
+        row["p50_vs_no_pending"] = row["p50_ms"] / alone if row["pending"] and alone else None
     for row in results["ingestion"]:
         base = next(r for r in results["ingestion"]
                     if r["backend"] == row["backend"] and r["clients"] == 1)
@@ -159,12 +178,17 @@ def add_ratios(results: dict) -> None:
 
 def tables(results: dict) -> list[Table]:
     latency = Table(title="Warm proposal latency over HTTP (ms)")
-    for column in ("database", "agent", "count", "p50", "p99", "p50 / random"):
+    for column in ("database", "agent", "count", "pending", "p50", "p99", "p50 / random",
+                   "p50 / no pending"):
         latency.add_column(column, justify="right")
+
+    def ratio(value: float | None) -> str:
+        return "" if value is None else f"{value:.2f}"
+
     for r in results["proposal_latency"]:
-        ratio = "" if r["p50_vs_random"] is None else f"{r['p50_vs_random']:.2f}"
-        latency.add_row(r["backend"], r["agent"], str(r["count"]), f"{r['p50_ms']:.1f}",
-                        f"{r['p99_ms']:.1f}", ratio)
+        latency.add_row(r["backend"], r["agent"], str(r["count"]), str(r["pending"]),
+                        f"{r['p50_ms']:.1f}", f"{r['p99_ms']:.1f}", ratio(r["p50_vs_random"]),
+                        ratio(r["p50_vs_no_pending"]))
     ingest = Table(title="Observation ingestion over HTTP, one observation per request")
     for column in ("database", "clients", "campaigns", "obs", "obs/s", "p50 ms", "p99 ms",
                    "rate / 1 client"):
@@ -194,7 +218,7 @@ def target_checks(results: dict) -> list[dict]:
                          "measured": f"{r['p99_ms']:.1f} ms",
                          "met": r["p99_ms"] <= TARGETS["ingestion_p99_ms_postgresql_32"]})
     for r in results["proposal_latency"]:
-        if r["count"] == 1:
+        if r["count"] == 1 and r["pending"] == 0:
             rows.append({"measurement": f"{r['backend']}, {r['agent']}: proposal p50",
                          "target": "<= 25 ms", "measured": f"{r['p50_ms']:.1f} ms",
                          "met": r["p50_ms"] <= TARGETS["proposal_p50_ms_count_1"]})
