@@ -129,6 +129,27 @@ class ServerProcess:
         raise TimeoutError(f"basil serve not ready after {self.ready_timeout} s:\n"
                            + self.log_tail())
 
+    def metric_totals(self) -> dict[str, float]:
+        """The server's ``/metrics``, summed over labels per sample name."""
+        from prometheus_client.parser import text_string_to_metric_families
+
+        text = httpx.get(f"{self.base_url}/metrics", timeout=30.0).text
+        totals: dict[str, float] = {}
+        for family in text_string_to_metric_families(text):
+            for sample in family.samples:
+                totals[sample.name] = totals.get(sample.name, 0.0) + sample.value
+        return totals
+
+    def wait_for_warm_up(self, timeout_s: float = 900.0) -> float:
+        """Seconds until the warm-up has compiled every hosted agent (measurements taken
+        before would time the compiler)."""
+        start = time.monotonic()
+        while self.metric_totals().get("basil_warm_up_running", 0.0) > 0:
+            if time.monotonic() - start > timeout_s:
+                raise TimeoutError("the server's warm-up did not finish")
+            time.sleep(0.5)
+        return time.monotonic() - start
+
     def log_tail(self, lines: int = 40) -> str:
         if not self.log_path.exists():
             return ""

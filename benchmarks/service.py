@@ -139,7 +139,8 @@ def run_backend(
     with tempfile.TemporaryDirectory() as data_dir, \
             ServerProcess(Path(data_dir), database_url) as server, \
             BasilClient(server.base_url, server.admin_key, timeout=120) as client:
-        console.log(f"{backend}: server up at {server.base_url}")
+        console.log(f"{backend}: server up at {server.base_url}, warm-up done after "
+                    f"{server.wait_for_warm_up():.1f} s more")
         latency = []
         for agent in _box_agents(client, agents):
             for count, pending in LATENCY_RUNS:

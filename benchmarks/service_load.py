@@ -28,9 +28,7 @@ import threading
 import time
 from pathlib import Path
 
-import httpx
 import numpy as np
-from prometheus_client.parser import text_string_to_metric_families
 from rich.console import Console
 from rich.table import Table
 
@@ -65,29 +63,9 @@ def _seeded_campaign(client: BasilClient, agent: str, seed: int) -> str:
     return cid
 
 
-def _samples(server: ServerProcess) -> dict[str, float]:
-    """The server's ``/metrics``, summed over labels per sample name."""
-    text = httpx.get(f"{server.base_url}/metrics", timeout=30.0).text
-    totals: dict[str, float] = {}
-    for family in text_string_to_metric_families(text):
-        for sample in family.samples:
-            totals[sample.name] = totals.get(sample.name, 0.0) + sample.value
-    return totals
-
-
-def _wait_for_warm_up(server: ServerProcess, timeout_s: float = 900.0) -> float:
-    """Seconds until the server's warm-up has compiled every hosted agent."""
-    start = time.perf_counter()
-    while _samples(server).get("basil_warm_up_running", 0.0) > 0:
-        if time.perf_counter() - start > timeout_s:
-            raise TimeoutError("the server's warm-up did not finish")
-        time.sleep(0.5)
-    return time.perf_counter() - start
-
-
 def _planner_batches(server: ServerProcess) -> tuple[float, float]:
     """(planner calls, experiments planned) so far, from the server's ``/metrics``."""
-    totals = _samples(server)
+    totals = server.metric_totals()
     return (
         totals.get("basil_planner_batch_size_count", 0.0),
         totals.get("basil_planner_batch_size_sum", 0.0),
@@ -133,7 +111,7 @@ def load_runs(root: Path, agent: str, repeats: int, console: Console) -> list[di
     for merge in (False, True):
         env = {"BASIL_MERGE_PROPOSALS": str(merge).lower(), "BASIL_WARM_UP": "true"}
         with ServerProcess(data_dir, env=env) as server:
-            console.log(f"merge={merge}: warm-up took {_wait_for_warm_up(server):.1f} s more")
+            console.log(f"merge={merge}: warm-up took {server.wait_for_warm_up():.1f} s more")
             with BasilClient(server.base_url, server.admin_key, timeout=120.0) as admin:
                 existing = [c["id"] for c in admin.iter_campaigns()]
                 campaigns = existing or [_seeded_campaign(admin, agent, s)
