@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 from sqlalchemy import Select, func, select, tuple_
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, undefer
 
 from agents.base import (
     Agent,
@@ -199,7 +199,9 @@ def list_campaigns(
     db: Database, principal: Principal, limit: int, cursor: str | None, archived: bool
 ) -> dict[str, Any]:
     after = decode_cursor(cursor, 2)
-    stmt = select(Campaign).order_by(Campaign.created_at, Campaign.id)
+    # every row's answer holds its design space: one query, not one per row
+    stmt = select(Campaign).options(undefer(Campaign.design_space))
+    stmt = stmt.order_by(Campaign.created_at, Campaign.id)
     if scope_of(principal) is not None:
         stmt = stmt.where(Campaign.project_id == principal.project_id)
     if not archived:

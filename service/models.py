@@ -89,7 +89,9 @@ class Campaign(Base):
     name: Mapped[str] = mapped_column(String(200))
     agent_id: Mapped[str] = mapped_column(String(64))
     agent_version: Mapped[str] = mapped_column(String(64))
-    design_space: Mapped[dict[str, Any]]
+    # Deferred: a pool of 10,000 candidates is a megabyte of JSON that most requests never
+    # read (the parsed space is cached per process, ``campaigns.setup_of``).
+    design_space: Mapped[dict[str, Any]] = mapped_column(deferred=True)
     objective: Mapped[dict[str, Any]]
     budget: Mapped[int] = mapped_column(Integer)
     reward: Mapped[str] = mapped_column(String(20))

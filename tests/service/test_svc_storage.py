@@ -9,7 +9,7 @@ import yaml
 from alembic import command
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
-from sqlalchemy import inspect, text
+from sqlalchemy import event, inspect, text
 from typer.testing import CliRunner
 
 from service.campaigns import replay
@@ -17,7 +17,7 @@ from service.cli import app as cli
 from service.db import alembic_config, include_object, make_engine, upgrade
 from service.models import Base
 from service.openapi import contract
-from tests.service.conftest import ADMIN, make_campaign, propose
+from tests.service.conftest import ADMIN, campaign_body, make_campaign, propose, space
 
 
 def test_models_and_migrations_agree(database_url):
@@ -81,3 +81,32 @@ def test_openapi_yaml_is_current():
     with open(Path(__file__).parents[2] / "openapi.yaml") as handle:
         checked_in = json.loads(json.dumps(yaml.safe_load(handle)))
     assert checked_in == contract(), "openapi.yaml is stale: run `basil openapi`"
+
+
+def test_requests_of_a_known_campaign_leave_its_design_space_unread(client, db):
+    """A pool's design space can be a megabyte of JSON: once the process knows the
+    campaign, proposing, observing and cancelling never select it; listing and reading
+    the campaign still return it whole."""
+    body = campaign_body(design_space=space(pool=200))
+    cid = client.post("/v1/campaigns", headers=ADMIN, json=body).json()["id"]
+    first = client.post(f"/v1/campaigns/{cid}/proposals", headers=ADMIN, json={"count": 2})
+    assert first.status_code == 201, first.text  # the process now knows the campaign
+    statements: list[str] = []
+
+    def record(conn, cursor, statement, *args):
+        statements.append(statement)
+
+    event.listen(db.engine, "before_cursor_execute", record)
+    try:
+        url = f"/v1/campaigns/{cid}"
+        experiments = client.post(f"{url}/proposals", headers=ADMIN, json={"count": 2}).json()
+        one, two = (e["id"] for e in experiments["experiments"])
+        observed = {"observations": [{"experiment_id": one, "value": 0.5}]}
+        assert client.post(f"{url}/observations", headers=ADMIN, json=observed).status_code == 200
+        assert client.post(f"{url}/experiments/{two}/cancel", headers=ADMIN).status_code == 200
+    finally:
+        event.remove(db.engine, "before_cursor_execute", record)
+    assert statements and not [s for s in statements if "design_space" in s]
+    (listed,) = client.get("/v1/campaigns", headers=ADMIN).json()["campaigns"]
+    assert len(listed["design_space"]["candidates"]) == 200
+    assert client.get(f"/v1/campaigns/{cid}", headers=ADMIN).json() == listed
