@@ -5,13 +5,13 @@
 Measures, on SQLite and (with ``--postgres-url`` or ``BASIL_TEST_POSTGRES_URL``) PostgreSQL:
 - warm proposal latency p50/p99 per hosted agent, ``count`` 1 and 4, on a campaign holding
   ten observations (each proposal is cancelled afterwards, so every request plans the same
-  problem and no shape grows), and ``count`` 1 with 16 experiments left pending (which the
-  agent must fantasise first);
+  problem and no shape grows), ``count`` 1 with 16 experiments left pending (which the
+  agent must fantasise first), and ``count`` 1 over a pool of 10,000 candidates;
 - observation ingestion: throughput and per-request p50/p99 with 1, 8 and 32 concurrent
   clients, one observation per request, each client on its own campaign ("separate") and
   all clients on one campaign ("shared": every write then queues on that campaign's lock).
-Ratios compare each agent with ``random`` (and the pending run with the same agent's run
-without pending experiments) and each ingestion run with one client on the same database.
+Ratios compare each agent with ``random`` (and the pending and pool runs with the same
+agent's plain run) and each ingestion run with one client on the same database.
 Clients and server share this machine's cores.
 """
 
@@ -53,8 +53,14 @@ def _percentiles(seconds: list[float]) -> dict[str, float]:
     return {"p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99))}
 
 
-def _campaign(client: BasilClient, agent: str, name: str, budget: int) -> str:
-    return client.create_campaign(name=name, agent=agent, design_space=BOX,
+def _campaign(client: BasilClient, agent: str, name: str, budget: int, candidates: int = 0) -> str:
+    space = BOX
+    if candidates:
+        points = np.random.default_rng(0).uniform(size=(candidates, len(BOX["parameters"])))
+        space = BOX | {"candidates": [{p["name"]: float(v) for p, v in
+                                       zip(BOX["parameters"], row, strict=True)}
+                                      for row in points]}
+    return client.create_campaign(name=name, agent=agent, design_space=space,
                                   objective=OBJECTIVE, budget=budget, seed=0)["id"]
 
 
@@ -70,13 +76,15 @@ def _box_agents(client: BasilClient, only: list[str] | None) -> list[str]:
     return box
 
 
-LATENCY_RUNS = ((1, 0), (4, 0), (1, 16))  # (count, pending experiments)
+# (count, pending experiments, pool candidates); the first two are each agent's plain runs
+LATENCY_RUNS = ((1, 0, 0), (4, 0, 0), (1, 16, 0), (1, 0, 10_000))
 
 
 def proposal_latency(
-    client: BasilClient, agent: str, count: int, pending: int, repeats: int
+    client: BasilClient, agent: str, count: int, pending: int, candidates: int, repeats: int
 ) -> dict:
-    cid = _campaign(client, agent, f"latency {agent} {count}", 10 + pending + repeats)
+    cid = _campaign(client, agent, f"latency {agent} {count}", 10 + pending + repeats,
+                    candidates)
     seed = client.propose(cid, 10)["experiments"]
     client.observe(cid, [{"experiment_id": e["id"], "value": float(np.sin(7 * i))}
                          for i, e in enumerate(seed)])
@@ -91,8 +99,8 @@ def proposal_latency(
             seconds.append(elapsed)
         for experiment in experiments:
             client.cancel_experiment(cid, experiment["id"])
-    return {"agent": agent, "count": count, "pending": pending, "requests": repeats,
-            **_percentiles(seconds)}
+    return {"agent": agent, "count": count, "pending": pending, "candidates": candidates,
+            "requests": repeats, **_percentiles(seconds)}
 
 
 def ingestion(server: ServerProcess, clients: int, shared: bool, per_client: int) -> dict:
@@ -143,11 +151,11 @@ def run_backend(
                     f"{server.wait_for_warm_up():.1f} s more")
         latency = []
         for agent in _box_agents(client, agents):
-            for count, pending in LATENCY_RUNS:
-                latency.append({"backend": backend,
-                                **proposal_latency(client, agent, count, pending, repeats)})
-                console.log(f"{backend}: {agent} count {count}, {pending} pending: "
-                            f"{latency[-1]['p50_ms']:.1f} ms")
+            for count, pending, candidates in LATENCY_RUNS:
+                latency.append({"backend": backend, **proposal_latency(
+                    client, agent, count, pending, candidates, repeats)})
+                console.log(f"{backend}: {agent} count {count}, {pending} pending, "
+                            f"{candidates} candidates: {latency[-1]['p50_ms']:.1f} ms")
         ingest = []
         for clients, shared in ((1, False), (8, False), (32, False), (8, True), (32, True)):
             per_client = per_run // clients
@@ -158,19 +166,21 @@ def run_backend(
 
 
 def add_ratios(results: dict) -> None:
-    """Each agent's p50 over ``random``'s, and over its own without pending experiments;
-    each ingestion rate over one client's."""
+    """Each agent's p50 over ``random``'s, and over its own plain run (no pending
+    experiments, no pool); each ingestion rate over one client's."""
     latency = results["proposal_latency"]
 
-    def p50(backend: str, agent: str, count: int, pending: int) -> float | None:
+    def p50(backend: str, agent: str, count: int, pending: int, pool: int) -> float | None:
         return next((r["p50_ms"] for r in latency if (r["backend"], r["agent"], r["count"],
-                     r["pending"]) == (backend, agent, count, pending)), None)
+                     r["pending"], r["candidates"]) == (backend, agent, count, pending, pool)),
+                    None)
 
     for row in latency:
-        base = p50(row["backend"], "random", row["count"], row["pending"])
+        base = p50(row["backend"], "random", row["count"], row["pending"], row["candidates"])
         row["p50_vs_random"] = row["p50_ms"] / base if base else None
-        alone = p50(row["backend"], row["agent"], row["count"], 0)
-        row["p50_vs_no_pending"] = row["p50_ms"] / alone if row["pending"] and alone else None
+        plain = p50(row["backend"], row["agent"], row["count"], 0, 0)
+        varied = row["pending"] or row["candidates"]
+        row["p50_vs_plain"] = row["p50_ms"] / plain if varied and plain else None
     for row in results["ingestion"]:
         base = next(r for r in results["ingestion"]
                     if r["backend"] == row["backend"] and r["clients"] == 1)
@@ -179,8 +189,8 @@ def add_ratios(results: dict) -> None:
 
 def tables(results: dict) -> list[Table]:
     latency = Table(title="Warm proposal latency over HTTP (ms)")
-    for column in ("database", "agent", "count", "pending", "p50", "p99", "p50 / random",
-                   "p50 / no pending"):
+    for column in ("database", "agent", "count", "pending", "pool", "p50", "p99",
+                   "p50 / random", "p50 / plain"):
         latency.add_column(column, justify="right")
 
     def ratio(value: float | None) -> str:
@@ -188,8 +198,8 @@ def tables(results: dict) -> list[Table]:
 
     for r in results["proposal_latency"]:
         latency.add_row(r["backend"], r["agent"], str(r["count"]), str(r["pending"]),
-                        f"{r['p50_ms']:.1f}", f"{r['p99_ms']:.1f}", ratio(r["p50_vs_random"]),
-                        ratio(r["p50_vs_no_pending"]))
+                        str(r["candidates"]), f"{r['p50_ms']:.1f}", f"{r['p99_ms']:.1f}",
+                        ratio(r["p50_vs_random"]), ratio(r["p50_vs_plain"]))
     ingest = Table(title="Observation ingestion over HTTP, one observation per request")
     for column in ("database", "clients", "campaigns", "obs", "obs/s", "p50 ms", "p99 ms",
                    "rate / 1 client"):
@@ -219,7 +229,7 @@ def target_checks(results: dict) -> list[dict]:
                          "measured": f"{r['p99_ms']:.1f} ms",
                          "met": r["p99_ms"] <= TARGETS["ingestion_p99_ms_postgresql_32"]})
     for r in results["proposal_latency"]:
-        if r["count"] == 1 and r["pending"] == 0:
+        if r["count"] == 1 and r["pending"] == r["candidates"] == 0:
             rows.append({"measurement": f"{r['backend']}, {r['agent']}: proposal p50",
                          "target": "<= 25 ms", "measured": f"{r['p50_ms']:.1f} ms",
                          "met": r["p50_ms"] <= TARGETS["proposal_p50_ms_count_1"]})
