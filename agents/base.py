@@ -8,6 +8,8 @@ All points are in the agent frame of ``agents.space`` (unit cube, outcomes maxim
 from __future__ import annotations
 
 import io
+import json
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import ClassVar, NamedTuple
@@ -131,13 +133,35 @@ def requested_reward_mode(belief: Belief, trained_modes: tuple[str, ...]) -> str
     return "best_found" if wanted else "cumulative"
 
 
+_BELIEF_MAGIC = b"basil-belief-1\n"
+
+
 def dumps_belief(belief: Belief) -> bytes:
-    """Serialise a belief for a snapshot (npz: portable, no pickle)."""
-    buffer = io.BytesIO()
-    np.savez(buffer, **{k: np.asarray(v) for k, v in belief.items()})
-    return buffer.getvalue()
+    """Serialise a belief for a snapshot: a magic line, a JSON header naming every array's
+    dtype and shape, then the arrays' bytes (no pickle). Reading it back costs a tenth of
+    what npz did (the ``ast`` parse of one npz header per array dominated a proposal)."""
+    arrays = {name: np.asarray(value) for name, value in belief.items()}
+    for name, array in arrays.items():
+        if array.dtype.hasobject:
+            raise ValueError(f"belief entry {name!r} holds Python objects; use numeric arrays")
+    header = json.dumps([[k, a.dtype.str, a.shape] for k, a in arrays.items()]).encode()
+    parts = [_BELIEF_MAGIC, len(header).to_bytes(4, "little"), header]
+    return b"".join(parts + [a.tobytes() for a in arrays.values()])
 
 
 def loads_belief(blob: bytes) -> Belief:
-    with np.load(io.BytesIO(blob), allow_pickle=False) as data:
-        return {k: data[k] for k in data.files}
+    blob = bytes(blob)  # a driver may hand back a memoryview
+    if blob.startswith(b"PK"):  # npz, as snapshots were written before the header format
+        with np.load(io.BytesIO(blob), allow_pickle=False) as data:
+            return {k: data[k] for k in data.files}
+    if not blob.startswith(_BELIEF_MAGIC):
+        raise ValueError("not a serialised belief")
+    start = len(_BELIEF_MAGIC) + 4
+    offset = start + int.from_bytes(blob[len(_BELIEF_MAGIC) : start], "little")
+    belief = {}
+    for name, dtype, shape in json.loads(blob[start:offset]):
+        dtype, count = np.dtype(dtype), math.prod(shape)
+        array = np.reshape(np.frombuffer(blob, dtype, count, offset), shape)
+        belief[name] = array.copy()  # writable, like the arrays it was made from
+        offset += dtype.itemsize * count
+    return belief

@@ -10,13 +10,19 @@ percentiles) are over the next ``--repeats`` calls of each method, wall clock, a
 Laplace variants of ``benchmarks/laplace.py``; ``gp-ei`` runs in the same process as a
 reference, since timings on a shared machine compare only within one run.
 
-    python -m benchmarks.belief_update [--repeats 60] [--agents rl2 rl2-stationary gp-ei]
+Snapshots: the service stores a belief after every observation and reads it for every
+proposal; writing and reading each agent's last belief is timed in the snapshot format
+(``agents.base.dumps_belief``) against npz, the format snapshots had before, in the same
+run.
+
+    python -m benchmarks.belief_update [--repeats 60] [--agents rl2 rl2-stationary varibased gp-ei]
         [--json benchmarks/results/belief_update.json]
 """
 
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import platform
 import time
@@ -28,10 +34,11 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from agents.base import Agent, PlanningBudget
+from agents.base import Agent, Belief, PlanningBudget, dumps_belief, loads_belief
 from agents.baselines.gp_agents import GPExpectedImprovement
 from agents.space import DesignSpace
 from agents.trained.rl2 import RL2Agent
+from agents.trained.varibased import VariBAsEDAgent
 
 HORIZON = 20  # observations per campaign, the rl2 checkpoint's horizon
 SEED = 40_000
@@ -39,6 +46,7 @@ METHODS = ("update", "propose", "summarize")
 AGENTS: dict[str, Callable[[], Agent]] = {
     "rl2": RL2Agent,  # Markov "sum Sigma", window 1 (the hosted default)
     "rl2-stationary": lambda: RL2Agent(laplace_variant="stationary", laplace_window=10),
+    "varibased": VariBAsEDAgent,
     "gp-ei": GPExpectedImprovement,
 }
 
@@ -61,6 +69,37 @@ def _timed(seconds: list[float], method: Callable, *args):
     return result
 
 
+def _median_us(fn: Callable[[], object], repeats: int) -> float:
+    seconds = []
+    for _ in range(repeats):
+        started = time.perf_counter()
+        fn()
+        seconds.append(time.perf_counter() - started)
+    return round(1e6 * float(np.median(seconds)), 1)
+
+
+def _npz(belief: Belief) -> bytes:
+    buffer = io.BytesIO()
+    np.savez(buffer, **belief)
+    return buffer.getvalue()
+
+
+def snapshot_costs(belief: Belief, repeats: int) -> dict[str, float]:
+    """Median microseconds to write and read ``belief``, in the snapshot format and npz."""
+    blob, npz = dumps_belief(belief), _npz(belief)
+    costs = {
+        "write_us": _median_us(lambda: dumps_belief(belief), repeats),
+        "read_us": _median_us(lambda: loads_belief(blob), repeats),
+        "write_npz_us": _median_us(lambda: _npz(belief), repeats),
+        "read_npz_us": _median_us(lambda: loads_belief(npz), repeats),
+        "bytes": len(blob),
+        "bytes_npz": len(npz),
+    }
+    costs["read_speedup"] = round(costs["read_npz_us"] / costs["read_us"], 2)
+    costs["write_speedup"] = round(costs["write_npz_us"] / costs["write_us"], 2)
+    return costs
+
+
 def measure(agent: Agent, repeats: int, seed: int = SEED) -> dict[str, dict[str, float]]:
     """Campaigns until every method has ``repeats`` timed calls after one warm-up campaign."""
     space = box()
@@ -79,6 +118,8 @@ def measure(agent: Agent, repeats: int, seed: int = SEED) -> dict[str, dict[str,
             _timed(times["summarize"], agent.summarize, space, belief, query)
         campaign += 1
     return {
+        "snapshot": snapshot_costs(belief, 10 * repeats),
+    } | {
         method: {
             "median_ms": round(1e3 * float(np.median(t[HORIZON:])), 4),
             "p90_ms": round(1e3 * float(np.percentile(t[HORIZON:], 90)), 4),
@@ -110,6 +151,18 @@ def main() -> None:
             name, *(f"{row[m]['median_ms']:.3f} ({row[m]['p90_ms']:.3f})" for m in METHODS)
         )
     Console().print(table)
+    snapshots = Table(title="belief snapshot, median us: this format against npz (earlier)")
+    for column in ("agent", "write", "write npz", "read", "read npz", "read speed-up", "bytes"):
+        snapshots.add_column(column, justify="right")
+    for name, row in results["agents"].items():
+        cost = row["snapshot"]
+        snapshots.add_row(
+            name,
+            *(f"{cost[k]:.0f}" for k in ("write_us", "write_npz_us", "read_us", "read_npz_us")),
+            f"{cost['read_speedup']:.1f}x",
+            f"{cost['bytes']} ({cost['bytes_npz']})",
+        )
+    Console().print(snapshots)
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(results, indent=2) + "\n")
     Console().print(f"wrote {args.json}")
