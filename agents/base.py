@@ -116,6 +116,15 @@ def configure_belief(belief: Belief, horizon: int, reward: str) -> tuple[Belief,
     return belief, takes_reward
 
 
+def padded_actions(points: np.ndarray, width: int) -> np.ndarray:
+    """Frame points [..., D] as a trained network's actions [..., width]: zeros pad the
+    coordinates a D-parameter campaign does not have (its mask tells the network)."""
+    points = np.asarray(points, np.float32)
+    padded = np.zeros((*points.shape[:-1], width), np.float32)
+    padded[..., : points.shape[-1]] = points
+    return padded
+
+
 def padded_to_power_of_two(items: list) -> list:
     """Padded by repeating the last, so that merged calls compile for a few sizes only."""
     return items + items[-1:] * ((1 << (len(items) - 1).bit_length()) - len(items))

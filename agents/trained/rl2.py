@@ -40,6 +40,7 @@ from agents.base import (
     BeliefSummary,
     PlanningBudget,
     Proposal,
+    padded_actions,
     requested_reward_mode,
 )
 from agents.belief import laplace
@@ -147,9 +148,7 @@ class RL2Agent(Agent):
         return next((g for g in matching if g.prior == self.prior), matching[0])
 
     def action_vector(self, space: DesignSpace, x: np.ndarray) -> np.ndarray:
-        padded = np.zeros((*np.shape(x)[:-1], self.family.action_dim), np.float32)
-        padded[..., : space.frame_dim] = np.asarray(x, np.float32)
-        return padded
+        return padded_actions(x, self.family.action_dim)
 
     # --- the Laplace readout z = f(x; phi) ---------------------------------------------
     def _readout(self, params):

@@ -35,6 +35,7 @@ from agents.base import (
     PlanningBudget,
     Proposal,
     ProposalRequest,
+    padded_actions,
     padded_to_power_of_two,
     requested_reward_mode,
 )
@@ -150,9 +151,8 @@ class _Trained(Agent):
         return next(g for g in self.family.groups if g.size == size)
 
     def action_vector(self, space: DesignSpace, x: np.ndarray) -> np.ndarray:
-        padded = np.zeros(self.family.action_dim, np.float32)
-        padded[: space.frame_dim] = np.asarray(x, np.float32)
-        return padded
+        """One frame point [D] or many [N, D] as network actions."""
+        return padded_actions(x, self.family.action_dim)
 
     def standardise(self, space: DesignSpace, y: float) -> float:
         g = self.group(space)
@@ -301,7 +301,7 @@ class _Trained(Agent):
         fantasy_key, plan_key, choose_keys, fantasy_keys, first = _request_keys(key, count)
         pending = np.asarray(pending, np.float32).reshape(-1, space.frame_dim)
         if len(pending):
-            actions, live = padded_rows(np.stack([self.action_vector(space, x) for x in pending]))
+            actions, live = padded_rows(self.action_vector(space, pending))
             hyper = self._fantasise_all(self.params, hyper, actions, live, fantasy_key)
         return _Plan(request, smc_config(budget), hyper, plan_key, choose_keys, fantasy_keys, first)
 
@@ -334,7 +334,7 @@ class _Trained(Agent):
         free = np.ones(len(space.pool), bool) if excluded is None else ~np.asarray(excluded)
         if free.sum() < count:
             raise ValueError(f"only {int(free.sum())} unused candidates left, {count} requested")
-        pool = np.stack([self.action_vector(space, c) for c in space.pool])
+        pool = self.action_vector(space, space.pool)
         chosen = []
         for k in jax.random.split(key, count):
             choose_key, fantasy = jax.random.split(k)
@@ -356,11 +356,7 @@ class _Trained(Agent):
     def summarize(self, space: DesignSpace, belief: Belief, query: np.ndarray) -> BeliefSummary:
         hyper = self._hyper(belief)
         query = np.asarray(query, np.float32).reshape(-1, space.frame_dim)
-        actions = (
-            np.stack([self.action_vector(space, q) for q in query])
-            if len(query)
-            else (np.zeros((0, self.family.action_dim), np.float32))
-        )
+        actions = self.action_vector(space, query)
         mean, std = self._moments(self.params, hyper, jnp.asarray(actions), jax.random.key(0))
         group = self.group(space)
         mean = np.asarray(mean) * group.outcome_std + group.outcome_mean
