@@ -59,9 +59,13 @@ from agents.training.rl2 import CHECKPOINT_DIR, Campaigns, load_checkpoint, roll
 from agents.training.tasks import Features, Group, TaskFamily, feature_vector
 
 CHECKPOINT = CHECKPOINT_DIR / "rl2.msgpack"
-BELIEF_LAYOUT = "b3"  # b2: fixed-size NLL ring buffer; b3: the campaign's ``reward`` key
+# b2: fixed-size NLL ring buffer; b3: the campaign's ``reward`` key; b4: a 20-slot buffer
+BELIEF_LAYOUT = "b4"
 _EDGE = 1e-3  # pool candidates on the box faces are scored just inside them
-OOD_WINDOW = 5  # observations the OOD score averages over
+# Observations the OOD score averages over: a whole campaign of the training horizon. On
+# held-out design campaigns (seed 40,000, not the benchmark's) the AUROC against a rough
+# GP prior rose with the window: 0.711 at 5, 0.759 at 10, 0.767 at 20.
+OOD_WINDOW = 20
 
 
 class _CarryCodec:

@@ -228,7 +228,7 @@ def test_hosted_agent_ood_score_averages_the_recent_predictive_nll(trained):
         np.testing.assert_allclose(
             np.sort(belief["nll"][: len(recent)]), np.sort(recent), rtol=1e-5, atol=1e-5
         )
-        step = t + 1
+        step = min(t + 1, len(agent.ood["mean"]))  # past the calibrated horizon: its last step
         expected = (np.mean(recent) - agent.ood["mean"][step - 1]) / agent.ood["std"][step - 1]
         assert agent.ood_score(belief) == pytest.approx(expected, rel=1e-4, abs=1e-4)
 
