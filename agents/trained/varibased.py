@@ -20,7 +20,6 @@ from __future__ import annotations
 import functools
 import json
 from dataclasses import dataclass
-from functools import partial
 from pathlib import Path
 from typing import ClassVar
 
@@ -236,7 +235,7 @@ class _Trained(Agent):
 
     def _fantasise_all_fn(self, params, hyper, actions, live, key):
         """Every pending experiment fantasised in one compiled scan."""
-        return absorb_live(partial(self._fantasise_fn, params), hyper, actions, live, key)
+        return absorb_live(functools.partial(self._fantasise_fn, params), hyper, actions, live, key)
 
     def _box_action(self, config: SMCConfig, params, key, hyper):
         out = run_smc(params, key, hyper, model=self.planning.model, config=config)
