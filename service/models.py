@@ -177,16 +177,14 @@ class Job(Base):
 
 
 class IdempotencyRecord(Base):
-    """The first response to a request sent with an ``Idempotency-Key``. ``lease_until``
-    marks it in flight; a lease left by a dead process expires and may be taken over."""
+    """The first response to a request sent with an ``Idempotency-Key``, committed in the
+    transaction of the request's own writes."""
 
     __tablename__ = "idempotency_records"
 
     scope: Mapped[str] = mapped_column(String(64), primary_key=True)  # the caller's key id
     key: Mapped[str] = mapped_column(String(255), primary_key=True)
     fingerprint: Mapped[str] = mapped_column(String(64))  # sha256 of method, path and body
-    owner: Mapped[str] = mapped_column(String(36))
-    lease_until: Mapped[datetime | None]
-    response_status: Mapped[int | None] = mapped_column(Integer)
-    response_body: Mapped[dict[str, Any] | None]
+    response_status: Mapped[int] = mapped_column(Integer)
+    response_body: Mapped[dict[str, Any]]
     created_at: Mapped[datetime] = mapped_column(default=utcnow)

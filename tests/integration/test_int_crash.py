@@ -62,23 +62,17 @@ def test_sigkill_mid_ingestion_loses_nothing_acknowledged(server, admin, new_cam
     _assert_consistent(admin, cid, logged)
 
     # Every robot now resends all of its work with its original keys: the acknowledged posts
-    # are answered again and change nothing, the rest land once. A post that was in flight
-    # at the kill may still hold its key's lease: it is refused as in flight, and stays
-    # pending (at most one per robot).
-    leased = set()
+    # are answered again and change nothing, the rest land once. A post in flight at the kill
+    # committed nothing, its key included, so nothing is left refused.
     with BasilClient(server.base_url, server.admin_key,
                      retry=RetryPolicy(attempts=1)) as resend:
         for experiment_id, value, key in work:
-            try:
-                resend.observe(cid, [{"experiment_id": experiment_id, "value": value}],
-                               idempotency_key=key)
-            except BasilError as refused:
-                assert refused.status == 409 and "Retry-After" in refused.headers, refused
-                leased.add(experiment_id)
-    assert len(leased) <= ROBOTS and not leased & set(logged)
+            ack = resend.observe(cid, [{"experiment_id": experiment_id, "value": value}],
+                                 idempotency_key=key)
+            assert [o["experiment_id"] for o in ack["observations"]] == [experiment_id]
     history = list(admin.iter_history(cid))
     assert sorted((o["experiment_id"], o["value"]) for o in history) == sorted(
-        (experiment_id, value) for experiment_id, value, _ in work if experiment_id not in leased)
+        (experiment_id, value) for experiment_id, value, _ in work)
     _assert_consistent(admin, cid, Counter(o["experiment_id"] for o in history))
 
 

@@ -19,7 +19,6 @@ from service import jobs
 from service.campaigns import replay
 from service.client import BasilClient, BasilError, RetryPolicy
 from service.db import Database
-from service.idempotency import LEASE
 from tests.production.conftest import UNIT_BOX, postgres_only
 
 pytestmark = pytest.mark.integration
@@ -162,10 +161,9 @@ def test_prod_postgres_restart_under_load(server):
     errors: list[BaseException] = []
 
     def robot(share: list[dict]) -> None:
-        # Patient enough to outlast an idempotency lease: a post that was in flight when the
-        # database went away keeps its key leased (the release failed too) until the lease
-        # expires; until then its retries are answered 409 in flight, with Retry-After.
-        retry = RetryPolicy(attempts=int(LEASE.total_seconds()) + 30, base_delay=0.1, max_delay=1.0)
+        # Patient enough to outlast the restart: a post in flight when the database went away
+        # committed nothing, key included, so its retry with the same key simply runs.
+        retry = RetryPolicy(attempts=60, base_delay=0.1, max_delay=1.0)
         try:
             with BasilClient(server.base_url, server.admin_key, retry=retry) as client:
                 for i, experiment in enumerate(share):

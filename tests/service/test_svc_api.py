@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import time
 
+import pytest
 from sqlalchemy import func, select
 
-from service import idempotency
+from service import campaigns, idempotency
 from service.models import BeliefSnapshot, Experiment, IdempotencyRecord, Observation
+from service.schemas import ObservationsRequest
+from service.security import ENV_ADMIN_ID, Principal
 from tests.service.conftest import ADMIN, campaign_body, make_campaign, make_key, propose, space
 
 
@@ -94,23 +97,36 @@ def test_idempotency_key_replays_the_first_response_and_writes_once(client, db):
     assert _counts(db) == counts
 
 
-def test_idempotent_repeat_while_first_in_flight_gets_409_retry_after(client, db):
+@pytest.mark.parametrize("solicited", [True, False], ids=["rejected-late", "rolled-back"])
+def test_idempotent_copies_racing_write_once_and_answer_alike(client, db, solicited):
+    """A copy of a request commits while the other is still working: the late one is either
+    rejected by the first's write (its experiment is completed now) or finds the key taken
+    as it commits; either way it writes nothing and answers as the first did."""
     campaign = make_campaign(client)
     [experiment] = propose(client, campaign["id"], 1)
-    path = f"/v1/campaigns/{campaign['id']}/observations"
-    body = {"observations": [{"experiment_id": experiment["id"], "value": 0.5}]}
-    from service.schemas import ObservationsRequest
-
-    print_ = idempotency.fingerprint(
-        "POST", path, ObservationsRequest.model_validate(body).model_dump_json()
+    item = (
+        {"experiment_id": experiment["id"], "value": 0.5}
+        if solicited
+        else {"parameters": {"temperature": 300.0, "cycles": 2, "solvent": "water"}, "value": 0.5}
     )
-    assert idempotency._claim(db, "env-admin", "slow-key", print_, "someone-else") is None
-    response = client.post(path, headers=ADMIN | {"Idempotency-Key": "slow-key"}, json=body)
-    assert response.status_code == 409 and response.headers["retry-after"] == "1"
+    path = f"/v1/campaigns/{campaign['id']}/observations"
+    request = ObservationsRequest.model_validate({"observations": [item]})
+    print_ = idempotency.fingerprint("POST", path, request.model_dump_json())
+    admin = Principal(ENV_ADMIN_ID, "admin", "", "", frozenset({"admin"}))
+    before, first = _counts(db), []
+
+    def overtaken(finish):
+        copy = client.post(path, headers=ADMIN | {"Idempotency-Key": "racing"}, json=request.model_dump())
+        assert copy.status_code == 200, copy.text
+        first.append(copy.json())
+        return campaigns.observe(db, admin, campaign["id"], request.observations, finish)
+
+    status, body = idempotency.run(db, ENV_ADMIN_ID, "racing", print_, overtaken, 200)
+    assert (status, body) == (200, first[0])
+    added = (0, 1) if solicited else (1, 1)
+    assert _counts(db) == (before[0] + added[0], before[1] + added[1])
     with db.read() as session:
-        record = session.get(IdempotencyRecord, ("env-admin", "slow-key"))
-        assert record.response_status is None
-    assert _counts(db) == (1, 0)
+        assert session.get(IdempotencyRecord, (ENV_ADMIN_ID, "racing")).response_body == first[0]
 
 
 def test_bad_inputs_are_problems_and_write_nothing(client, db):

@@ -42,10 +42,22 @@ def test_upgrade_keeps_data_of_a_database_created_by_the_first_revision(database
                 "VALUES ('p1', 'old-lab', CURRENT_TIMESTAMP)"
             )
         )
+        for key, status, body in (("answered", 201, '{"version": 3}'), ("leased", None, None)):
+            conn.execute(
+                text(
+                    "INSERT INTO idempotency_records (scope, key, fingerprint, owner, "
+                    "lease_until, response_status, response_body, created_at) VALUES "
+                    "('k1', :key, 'f', 'o', CURRENT_TIMESTAMP, :status, :body, CURRENT_TIMESTAMP)"
+                ),
+                {"key": key, "status": status, "body": body},
+            )
     upgrade(database_url)
     with engine.connect() as conn:
         assert conn.execute(text("SELECT name FROM projects")).scalar_one() == "old-lab"
-        assert conn.execute(text("SELECT version_num FROM alembic_version")).scalar_one() == "0002"
+        assert conn.execute(text("SELECT version_num FROM alembic_version")).scalar_one() == "0003"
+        # A key still leased was never taken under the new rule; an answered one is kept.
+        kept = conn.execute(text("SELECT key, response_status FROM idempotency_records")).all()
+        assert [tuple(row) for row in kept] == [("answered", 201)]
         tables = set(inspect(conn).get_table_names())
     engine.dispose()
     assert {"campaigns", "observations", "belief_snapshots", "jobs"} <= tables
