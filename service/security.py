@@ -99,18 +99,23 @@ class Authenticator:
     def authenticate(self, db: Database, token: str) -> Principal | None:
         """The key's principal; a verified key (the admin key too) is remembered for
         ``cache_s``, so a busy robot's requests skip argon2 and the database."""
-        digest = hashlib.sha256(token.encode()).digest()
-        now = time.monotonic()
-        with self._lock:
-            cached = self._cache.get(digest)
-        if cached and cached[0] > now:
-            return cached[1]
+        remembered = self.remembered(token)
+        if remembered is not None:
+            return remembered
+        digest, now = hashlib.sha256(token.encode()).digest(), time.monotonic()
         with db.read() as session:
             principal = self._verify(session, token)
         if principal is not None:
             with self._lock:
                 self._cache[digest] = (now + self._cache_s, principal)
         return principal
+
+    def remembered(self, token: str) -> Principal | None:
+        """The principal of a key verified less than ``cache_s`` ago; no I/O."""
+        digest = hashlib.sha256(token.encode()).digest()
+        with self._lock:
+            cached = self._cache.get(digest)
+        return cached[1] if cached and cached[0] > time.monotonic() else None
 
     def _verify(self, session: Session, token: str) -> Principal | None:
         if self._admin_key and hmac.compare_digest(token.encode(), self._admin_key.encode()):

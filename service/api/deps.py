@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from typing import Annotated, Any
 
 from fastapi import Depends, Header, Request
+from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
@@ -28,27 +29,45 @@ class Runtime:
     worker: InProcessWorker | None
 
 
-def get_runtime(request: Request) -> Runtime:
+async def get_runtime(request: Request) -> Runtime:
     return request.app.state.runtime
 
 
 RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
 _bearer = HTTPBearer(auto_error=False, description="an API key: `Authorization: Bearer <key>`")
 
+# The dependencies run on the event loop (a sync one costs a hop to the thread pool, three
+# per request); only verifying a key not seen lately, which reads the database and runs
+# argon2, goes to the pool.
 
-def get_principal(
+
+async def get_principal(
     request: Request,
     runtime: RuntimeDep,
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
 ) -> Principal:
-    return authenticate(request, runtime, credentials.credentials if credentials else None)
+    token = credentials.credentials if credentials else None
+    _admit(request, runtime)
+    principal = runtime.auth.remembered(token) if token else None
+    if principal is None and token:
+        principal = await run_in_threadpool(runtime.auth.authenticate, runtime.db, token)
+    return _accepted(request, runtime, principal)
 
 
 def authenticate(request: Request, runtime: Runtime, token: str | None) -> Principal:
     """The caller of ``token`` (a bearer key from a header or the dashboard's cookie), under
     the failed-authentication rate limit; raises 429 or 401 problems."""
-    address = request.client.host if request.client else "unknown"
-    wait = runtime.limiter.retry_after(address)
+    _admit(request, runtime)
+    principal = runtime.auth.authenticate(runtime.db, token) if token else None
+    return _accepted(request, runtime, principal)
+
+
+def _address(request: Request) -> str:
+    return request.client.host if request.client else "unknown"
+
+
+def _admit(request: Request, runtime: Runtime) -> None:
+    wait = runtime.limiter.retry_after(_address(request))
     if wait is not None:
         raise Problem(
             429,
@@ -56,9 +75,11 @@ def authenticate(request: Request, runtime: Runtime, token: str | None) -> Princ
             "too many failed authentications from this address; wait and retry",
             headers={"Retry-After": str(wait)},
         )
-    principal = runtime.auth.authenticate(runtime.db, token) if token else None
+
+
+def _accepted(request: Request, runtime: Runtime, principal: Principal | None) -> Principal:
     if principal is None:
-        runtime.limiter.fail(address)
+        runtime.limiter.fail(_address(request))
         raise Problem(
             401,
             "unauthorized",
@@ -68,8 +89,8 @@ def authenticate(request: Request, runtime: Runtime, token: str | None) -> Princ
     return principal
 
 
-def require(scope: str) -> Callable[..., Principal]:
-    def check(principal: Annotated[Principal, Depends(get_principal)]) -> Principal:
+def require(scope: str) -> Callable[..., Awaitable[Principal]]:
+    async def check(principal: Annotated[Principal, Depends(get_principal)]) -> Principal:
         if not principal.allows(scope):
             raise Problem(403, "missing-scope", f"this key lacks the {scope!r} scope")
         return principal
@@ -93,7 +114,7 @@ IdempotencyKey = Annotated[
 ]
 
 
-def limit_param(limit: int = DEFAULT_LIMIT) -> int:
+async def limit_param(limit: int = DEFAULT_LIMIT) -> int:
     if not 1 <= limit <= MAX_LIMIT:
         raise Problem(
             422, "invalid-limit", f"limit: must be between 1 and {MAX_LIMIT}", field="limit"
