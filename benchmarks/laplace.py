@@ -8,7 +8,10 @@ source compares against). Lines are means with 99% BCa intervals over campaigns.
 
 OOD: in-prior campaigns (the training groups) against campaigns of a rougher GP prior
 (length-scales 0.02-0.05 instead of 0.1-0.5); AUROC at the last step of the agent's OOD
-score (windowed predictive NLL) and of the Laplace consecutive KL as a score.
+score (windowed predictive NLL) and of the Laplace consecutive KL as a score. Two references
+score the very observations the policy gathered with a GP's marginal likelihood: the
+evidence under the training prior's length-scales alone (knows nothing of the other prior),
+and the ratio of the rough prior's evidence to it (an oracle: the ceiling for these data).
 
     python -m benchmarks.laplace [--campaigns 32] [--out benchmarks/results]
 """
@@ -53,6 +56,46 @@ def rough_gp_family(family: TaskFamily) -> TaskFamily:
     return dataclasses.replace(family, name="rough-gp", groups=groups)
 
 
+def gp_evidence(x: np.ndarray, y: np.ndarray, lengthscales: np.ndarray) -> float:
+    """Largest log marginal likelihood of ``y`` [T] at ``x`` [T, D] under an isotropic
+    squared-exponential GP, over a grid of length-scales and of signal and noise scales
+    relative to the campaign's own spread."""
+    y = y - y.mean()
+    spread = y.std() + 1e-6
+    grid = np.array(np.meshgrid(lengthscales, (0.5, 1.0, 2.0), (0.01, 0.1))).reshape(3, -1).T
+    length, signal, noise = (grid[:, i, None, None] for i in range(3))
+    sq = ((x[:, None, :] - x[None, :, :]) ** 2).sum(-1)
+    eye = np.eye(len(y))
+    cov = (signal * spread) ** 2 * np.exp(-0.5 * sq / length**2) + ((noise * spread) ** 2 + 1e-6) * eye
+    chol = np.linalg.cholesky(cov)
+    white = np.linalg.solve(chol, np.broadcast_to(y[:, None], (len(grid), len(y), 1)))[..., 0]
+    log_det = np.log(np.diagonal(chol, axis1=1, axis2=2)).sum(-1)
+    return float((-0.5 * (white**2).sum(-1) - log_det - 0.5 * len(y) * np.log(2 * np.pi)).max())
+
+
+def gp_scores(family: TaskFamily, trace, lengthscales: np.ndarray) -> np.ndarray:
+    """``gp_evidence`` of every campaign of ``trace`` (groups in order, D coords each)."""
+    per_group = trace.outcome.shape[0] // len(family.groups)
+    return np.array(
+        [
+            gp_evidence(trace.action[b, :, : g.size], trace.outcome[b], lengthscales)
+            for i, g in enumerate(family.groups)
+            for b in range(i * per_group, (i + 1) * per_group)
+        ]
+    )
+
+
+def ood_references(family: TaskFamily, rough: TaskFamily, in_trace, out_trace) -> dict:
+    trained = next(g.env.lengthscales for g in family.groups if g.prior == "gp")
+    smooth, jagged = np.geomspace(*trained, 4), np.geomspace(*ROUGH_LENGTHSCALES, 3)
+    in_smooth, out_smooth = gp_scores(family, in_trace, smooth), gp_scores(rough, out_trace, smooth)
+    in_jagged, out_jagged = gp_scores(family, in_trace, jagged), gp_scores(rough, out_trace, jagged)
+    return {
+        "auroc_gp_evidence": auroc(-in_smooth, -out_smooth),
+        "auroc_gp_likelihood_ratio": auroc(in_jagged - in_smooth, out_jagged - out_smooth),
+    }
+
+
 def series(values: np.ndarray) -> dict[str, list[float]]:
     """Mean and 99% BCa interval per step of ``values`` [B, T]."""
     intervals = [
@@ -79,7 +122,7 @@ def run(campaigns: int, out: Path, seed: int = 30_000) -> dict:
             if g.prior == "fourier"
         ]
     )
-    traces = {}
+    traces, ood_traces = {}, {}
     for name, agent in agents.items():
         trace = jax.jit(trace_campaigns, static_argnums=(0, 1))
         traces[name] = jax.device_get(
@@ -94,6 +137,7 @@ def run(campaigns: int, out: Path, seed: int = 30_000) -> dict:
                 jax.random.key(seed + 1),
             )
         )
+        ood_traces[name] = ood
         window = agent.ood_window
         last = -1
         in_nll = windowed_nll(np.asarray(traces[name].nll), window)[:, last]
@@ -108,6 +152,8 @@ def run(campaigns: int, out: Path, seed: int = 30_000) -> dict:
             "auroc_laplace_kl": auroc(in_kl, out_kl),
         }
     first = traces[next(iter(traces))]
+    # Every variant's policy acted alike (same network, same keys): one set of observations.
+    results["ood_references"] = ood_references(family, rough, first, ood_traces[name])
     results["vrnn_baseline"] = {
         "entropy": series(np.asarray(first.vrnn_entropy)[fourier_rows]),
         "consecutive_kl": series(np.asarray(first.vrnn_kl)[fourier_rows]),
@@ -159,6 +205,12 @@ def main() -> None:
             f"{data.get('auroc_laplace_kl', float('nan')):.3f}",
         )  # fmt: skip
     Console().print(table)
+    references = results["ood_references"]
+    Console().print(
+        "OOD AUROC on the same observations: GP evidence under the training length-scales "
+        f"{references['auroc_gp_evidence']:.3f}, rough/training GP likelihood ratio (oracle) "
+        f"{references['auroc_gp_likelihood_ratio']:.3f}"
+    )
     Console().print(f"wrote {args.out / 'laplace.json'} and {args.out / 'laplace.png'}")
 
 

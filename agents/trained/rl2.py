@@ -378,6 +378,8 @@ class CampaignTrace(NamedTuple):
     simple_regret: jax.Array  # raw optimum minus the best noise-free value so far
     vrnn_entropy: jax.Array  # the same two diagnostics of the learned VRNN belief head
     vrnn_kl: jax.Array
+    action: jax.Array  # [B, T, A] the frame points the policy chose
+    outcome: jax.Array  # [B, T] what it observed there (standardised)
 
 
 def trace_campaigns(
@@ -422,7 +424,10 @@ def trace_campaigns(
     )
     _, (nll, entropy, kl, vrnn_entropy, vrnn_kl) = jax.lax.scan(one_step, (hyper, lap), time_major)
     regret = optimum[:, None] - jax.lax.cummax(traj.true_value, axis=1)
-    return CampaignTrace(nll.T, entropy.T, kl.T, regret, vrnn_entropy.T, vrnn_kl.T)
+    outcome = traj.outcome.reshape(traj.reward.shape)
+    return CampaignTrace(
+        nll.T, entropy.T, kl.T, regret, vrnn_entropy.T, vrnn_kl.T, traj.action, outcome
+    )
 
 
 def windowed_nll(nll: np.ndarray, window: int) -> np.ndarray:
