@@ -3,10 +3,10 @@
 ``BasilClient`` (sync) and ``AsyncBasilClient`` (async) share one request-building layer:
 every endpoint is written once, in ``_Endpoints``, as a ``Call`` (method, path, query, body,
 headers, whether a retry is safe); the two clients differ only in how they send a ``Call``.
-Retries with exponential backoff cover connection errors, 503 and 409-with-``Retry-After``
-(an idempotent request still in flight on the server), and only for calls that are safe to
-repeat: reads, cancels, archives, and the posts that carry an ``Idempotency-Key`` (campaigns,
-proposals, observations). Each logical post gets one key, generated once and reused by all of
+Retries with exponential backoff cover connection errors and 503 (``Retry-After`` wins
+when the server sends it), and only for calls that are safe to repeat: reads, cancels,
+archives, and the posts that carry an ``Idempotency-Key`` (campaigns, proposals,
+observations). Each logical post gets one key, generated once and reused by all of
 its retries, so a retry after a lost answer gets the first answer back and writes nothing.
 Creating an API key is never retried: its answer is the only copy of the key.
 
@@ -101,11 +101,9 @@ class RetryPolicy:
         backoff = random.uniform(0, min(self.max_delay, self.base_delay * 2 ** (attempt - 1)))
         if response is None:
             return backoff
-        retry_after = _retry_after(response)
         if response.status_code == 503:
+            retry_after = _retry_after(response)
             return backoff if retry_after is None else retry_after
-        if response.status_code == 409 and retry_after is not None:
-            return retry_after
         return None
 
 
