@@ -65,8 +65,8 @@ def gp_evidence(x: np.ndarray, y: np.ndarray, lengthscales: np.ndarray) -> float
     grid = np.array(np.meshgrid(lengthscales, (0.5, 1.0, 2.0), (0.01, 0.1))).reshape(3, -1).T
     length, signal, noise = (grid[:, i, None, None] for i in range(3))
     sq = ((x[:, None, :] - x[None, :, :]) ** 2).sum(-1)
-    eye = np.eye(len(y))
-    cov = (signal * spread) ** 2 * np.exp(-0.5 * sq / length**2) + ((noise * spread) ** 2 + 1e-6) * eye
+    jitter = ((noise * spread) ** 2 + 1e-6) * np.eye(len(y))
+    cov = (signal * spread) ** 2 * np.exp(-0.5 * sq / length**2) + jitter
     chol = np.linalg.cholesky(cov)
     white = np.linalg.solve(chol, np.broadcast_to(y[:, None], (len(grid), len(y), 1)))[..., 0]
     log_det = np.log(np.diagonal(chol, axis1=1, axis2=2)).sum(-1)

@@ -116,7 +116,8 @@ def test_idempotent_copies_racing_write_once_and_answer_alike(client, db, solici
     before, first = _counts(db), []
 
     def overtaken(finish):
-        copy = client.post(path, headers=ADMIN | {"Idempotency-Key": "racing"}, json=request.model_dump())
+        headers = ADMIN | {"Idempotency-Key": "racing"}
+        copy = client.post(path, headers=headers, json=request.model_dump())
         assert copy.status_code == 200, copy.text
         first.append(copy.json())
         return campaigns.observe(db, admin, campaign["id"], request.observations, finish)
