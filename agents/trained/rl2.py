@@ -15,8 +15,8 @@
 - ``summarize``: entropy and consecutive KL of the Laplace belief ``N(z_t, Lambda_t^-1)``
   over the 32-d belief features ``z_t`` the policy reads; predictive mean/std at query points
   from the outcome decoder (trained beside PPO with the VRNN ELBO, averaged over 16 latent
-  samples of the VRNN belief); OOD score = mean predictive NLL of the recent outcomes,
-  standardised against in-prior campaigns at the same step (statistics in the model card).
+  samples of the VRNN belief); OOD score = the GP-evidence surprise of the recent
+  observations (``agents.belief.ood``; its in-prior statistics are in the model card).
 
 Outcomes enter the network standardised with the training statistics of the group (prior, D)
 the agent is told to assume (``prior``), as for ``varibased``.
@@ -43,7 +43,7 @@ from agents.base import (
     padded_actions,
     requested_reward_mode,
 )
-from agents.belief import laplace
+from agents.belief import laplace, ood
 from agents.networks.heads import (
     Gaussian,
     box_sample,
@@ -59,13 +59,10 @@ from agents.training.rl2 import CHECKPOINT_DIR, Campaigns, load_checkpoint, roll
 from agents.training.tasks import Features, Group, TaskFamily, feature_vector
 
 CHECKPOINT = CHECKPOINT_DIR / "rl2.msgpack"
-# b2: fixed-size NLL ring buffer; b3: the campaign's ``reward`` key; b4: a 20-slot buffer
-BELIEF_LAYOUT = "b4"
+# b2: fixed-size NLL ring buffer; b3: the campaign's ``reward`` key; b4: a 20-slot buffer;
+# b5: a ring of recent observations for the GP-evidence OOD score instead of NLLs
+BELIEF_LAYOUT = "b5"
 _EDGE = 1e-3  # pool candidates on the box faces are scored just inside them
-# Observations the OOD score averages over: a whole campaign of the training horizon. On
-# held-out design campaigns (seed 40,000, not the benchmark's) the AUROC against a rough
-# GP prior rose with the window: 0.711 at 5, 0.759 at 10, 0.767 at 20.
-OOD_WINDOW = 20
 
 
 class _CarryCodec:
@@ -92,7 +89,6 @@ class RL2State(NamedTuple):
     hyper: HyperState  # sequence-model carry, VRNN belief head and task features
     laplace: laplace.LaplaceState
     previous: laplace.GaussianBelief  # the Laplace belief before the latest observation
-    nll: jax.Array  # [ood_window] predictive NLLs, observation t (0-based) in slot t % window
 
 
 class RL2Agent(Agent):
@@ -115,6 +111,8 @@ class RL2Agent(Agent):
         self.planning = BeliefPlanning(self.net, self.family)
         self.prior = prior or self.family.groups[0].prior
         self.ood = self.card.get("ood_statistics")  # None until ``calibrate`` has run
+        if self.ood is not None and self.ood.get("score") != "gp-evidence":
+            self.ood = None  # statistics of an older score would misread this one
         # The belief layout is part of the version: a snapshot of another layout is replayed.
         self.version = f"{self.card['date']}+{BELIEF_LAYOUT}"
         self.variant, self.window, self.prior_precision = (
@@ -122,7 +120,7 @@ class RL2Agent(Agent):
             laplace_window,
             prior_precision,
         )
-        self.ood_window = self.ood["window"] if self.ood else OOD_WINDOW
+        self.ood_window = self.ood["window"] if self.ood else ood.WINDOW
         template = initial_carry(self.net.config)
         self._codec = _CarryCodec(template)
         self._carry_structure = jax.tree.structure(template)
@@ -185,7 +183,6 @@ class RL2Agent(Agent):
             "precision": lap.precision,
             "previous_mean": state.previous.mean,
             "previous_precision": state.previous.precision,
-            "nll": state.nll,
         }
 
     def _unpack(self, belief: Belief) -> RL2State:
@@ -207,7 +204,7 @@ class RL2Agent(Agent):
         previous = laplace.GaussianBelief(
             jnp.asarray(belief["previous_mean"]), jnp.asarray(belief["previous_precision"])
         )
-        return RL2State(hyper, lap, previous, jnp.asarray(belief["nll"], jnp.float32))
+        return RL2State(hyper, lap, previous)
 
     def _initial_fn(self, params, group: Group, best_found) -> dict[str, jax.Array]:
         hyper = self.planning.initial(params, group, best_found)
@@ -215,7 +212,7 @@ class RL2Agent(Agent):
             self.window, self._input_dim, self.net.config.latent_dim, self.prior_precision
         )
         previous = laplace.GaussianBelief(hyper.belief.mean, lap.precision)
-        return self._pack(RL2State(hyper, lap, previous, jnp.zeros((self.ood_window,))))
+        return self._pack(RL2State(hyper, lap, previous))
 
     def init_belief(
         self,
@@ -225,7 +222,8 @@ class RL2Agent(Agent):
     ) -> Belief:
         best_found = float(reward == "best_found" and "best_found" in self.family.reward_modes)
         belief = jax.device_get(self._initial(self.group(space), jnp.float32(best_found)))
-        return {**belief, "reward": np.array("best_found" if best_found else "cumulative")}
+        ring = ood.empty_ring(self.family.action_dim, self.ood_window)
+        return {**belief, **ring, "reward": np.array("best_found" if best_found else "cumulative")}
 
     def hyper_state(self, space: DesignSpace, belief: Belief) -> HyperState:
         """The planner's hyper-state of a campaign belief."""
@@ -237,36 +235,32 @@ class RL2Agent(Agent):
         mode = requested_reward_mode(belief, self.family.reward_modes)
         if mode is not None:
             belief = self.init_belief(space, 0, mode)
-        return {k: v for k, v in belief.items() if k != "reward"}
+        return {k: v for k, v in belief.items() if k not in ("reward", *ood.RING_KEYS)}
 
     # --- update -------------------------------------------------------------------------
-    def _absorb_fn(self, params, hyper: HyperState, lap, action_vec, outcome, key):
-        """One observation: (next hyper-state, next Laplace state, its predictive NLL)."""
-        nll = -self.planning.predictive_log_prob(params, key, hyper, action_vec, outcome)
+    def _absorb_fn(self, params, hyper: HyperState, lap, action_vec, outcome):
+        """One observation: (next hyper-state, next Laplace state)."""
         new = self.planning.absorb(params, hyper, action_vec, outcome)
         state = feature_vector(new.features, self.family.horizon)
         u = jnp.concatenate([action_vec, outcome[None], state])
         phi = self._codec.to_phi(new.carry)
-        lap = laplace.update(self._readout(params), lap, phi, u, self.variant)
-        return new, lap, nll
+        return new, laplace.update(self._readout(params), lap, phi, u, self.variant)
 
     def _update_belief_fn(self, params, belief: Belief, action_vec, outcome):
         state = self._unpack(belief)
-        t = state.hyper.features.t
-        # The NLL's latent samples are keyed by the step: a replay draws the same ones.
-        hyper, lap, nll = self._absorb_fn(
-            params, state.hyper, state.laplace, action_vec, outcome, jax.random.key(t)
-        )
+        hyper, lap = self._absorb_fn(params, state.hyper, state.laplace, action_vec, outcome)
         previous = laplace.GaussianBelief(state.hyper.belief.mean, state.laplace.precision)
-        nll_buffer = state.nll.at[t % self.ood_window].set(nll)
-        return self._pack(RL2State(hyper, lap, previous, nll_buffer))
+        return self._pack(RL2State(hyper, lap, previous))
 
     def update(self, space: DesignSpace, belief: Belief, x: np.ndarray, y: float) -> Belief:
         g = self.group(space)
         outcome = np.float32((float(y) - g.outcome_mean) / g.outcome_std)
         arrays = self._arrays(space, belief)
-        new = jax.device_get(self._update(arrays, self.action_vector(space, x), outcome))
-        return {**new, "reward": np.array("best_found" if new["best_found"] else "cumulative")}
+        action = self.action_vector(space, x)
+        new = jax.device_get(self._update(arrays, action, outcome))
+        ring = ood.remember(belief, int(arrays["t"]), action, outcome)
+        reward = "best_found" if new["best_found"] else "cumulative"
+        return {**new, **ring, "reward": np.array(reward)}
 
     # --- propose ------------------------------------------------------------------------
     def _act_fn(self, params, hyper: HyperState, key):
@@ -357,13 +351,7 @@ class RL2Agent(Agent):
         )
 
     def ood_score(self, belief: Belief) -> float:
-        """Recent predictive surprise, standardised against in-prior campaigns at that step."""
-        seen = min(int(belief["t"]), self.ood_window)
-        if seen == 0 or self.ood is None:
-            return 0.0
-        recent = np.asarray(belief["nll"])[:seen]  # slot order is irrelevant to the mean
-        step = min(int(belief["t"]), len(self.ood["mean"])) - 1
-        return float((recent.mean() - self.ood["mean"][step]) / self.ood["std"][step])
+        return 0.0 if self.ood is None else ood.score(self.ood, belief)
 
 
 # --- campaign traces: OOD calibration and Laplace diagnostics --------------------------------
@@ -372,7 +360,6 @@ class RL2Agent(Agent):
 class CampaignTrace(NamedTuple):
     """Per observation t = 1..T of a batch of campaigns ``[B, T]``."""
 
-    nll: jax.Array  # predictive NLL of y_t before absorbing it (standardised units)
     entropy: jax.Array  # Laplace entropy after absorbing y_t
     consecutive_kl: jax.Array  # KL(b_t || b_{t-1}) of the Laplace belief
     simple_regret: jax.Array  # raw optimum minus the best noise-free value so far
@@ -387,8 +374,7 @@ def trace_campaigns(
 ) -> CampaignTrace:
     """Run the agent's policy on ``campaigns`` of ``family`` (the training frame, or another
     prior's for out-of-distribution campaigns) and replay them through ``update``."""
-    act_key, nll_key = jax.random.split(key)
-    traj = rollout(agent.config, family, agent.params, act_key, campaigns)
+    traj = rollout(agent.config, family, agent.params, key, campaigns)
     per_group = traj.reward.shape[0] // len(family.groups)
     hyper = jax.tree.map(
         lambda *x: jnp.concatenate(x),
@@ -403,49 +389,24 @@ def trace_campaigns(
         agent.window, agent._input_dim, agent.net.config.latent_dim, agent.prior_precision
     )
     lap = jax.tree.map(lambda x: jnp.broadcast_to(x, (traj.reward.shape[0], *x.shape)), lap)
-    update = jax.vmap(agent._absorb_fn, (None, 0, 0, 0, 0, 0))
+    update = jax.vmap(agent._absorb_fn, (None, 0, 0, 0, 0))
 
     def one_step(loop, inputs):
         hyper, lap = loop
-        action, outcome, step_key = inputs
-        keys = jax.random.split(step_key, action.shape[0])
-        new, new_lap, nll = update(agent.params, hyper, lap, action, outcome, keys)
+        action, outcome = inputs
+        new, new_lap = update(agent.params, hyper, lap, action, outcome)
         current = laplace.GaussianBelief(new.belief.mean, new_lap.precision)
         previous = laplace.GaussianBelief(hyper.belief.mean, lap.precision)
         entropy = jax.vmap(laplace.entropy)(current)
         kl = jax.vmap(laplace.kl_divergence)(current, previous)
         learned = (gaussian_entropy(new.belief), gaussian_kl(new.belief, hyper.belief))
-        return (new, new_lap), (nll, entropy, kl, *learned)
+        return (new, new_lap), (entropy, kl, *learned)
 
-    time_major = (
-        jnp.swapaxes(traj.action, 0, 1),
-        jnp.swapaxes(traj.outcome, 0, 1),
-        jax.random.split(nll_key, family.horizon),
-    )
-    _, (nll, entropy, kl, vrnn_entropy, vrnn_kl) = jax.lax.scan(one_step, (hyper, lap), time_major)
+    time_major = (jnp.swapaxes(traj.action, 0, 1), jnp.swapaxes(traj.outcome, 0, 1))
+    _, (entropy, kl, vrnn_entropy, vrnn_kl) = jax.lax.scan(one_step, (hyper, lap), time_major)
     regret = optimum[:, None] - jax.lax.cummax(traj.true_value, axis=1)
     outcome = traj.outcome.reshape(traj.reward.shape)
-    return CampaignTrace(
-        nll.T, entropy.T, kl.T, regret, vrnn_entropy.T, vrnn_kl.T, traj.action, outcome
-    )
-
-
-def windowed_nll(nll: np.ndarray, window: int) -> np.ndarray:
-    """Mean of the last ``window`` NLLs at every step [B, T] (what ``ood_score`` averages)."""
-    cumulative = np.cumsum(np.pad(nll, ((0, 0), (1, 0))), axis=1)
-    steps = np.arange(1, nll.shape[1] + 1)
-    start = np.maximum(steps - window, 0)
-    return (cumulative[:, steps] - cumulative[:, start]) / (steps - start)
-
-
-def ood_statistics(trace: CampaignTrace, window: int = OOD_WINDOW) -> dict:
-    """Per-step mean and std of the windowed NLL over in-prior campaigns."""
-    recent = windowed_nll(np.asarray(trace.nll), window)
-    return {
-        "window": window,
-        "mean": recent.mean(axis=0).round(5).tolist(),
-        "std": np.maximum(recent.std(axis=0), 1e-3).round(5).tolist(),
-    }
+    return CampaignTrace(entropy.T, kl.T, regret, vrnn_entropy.T, vrnn_kl.T, traj.action, outcome)
 
 
 def calibrate(checkpoint: Path = CHECKPOINT, per_group: int = 32, seed: int = 20_000) -> dict:
@@ -457,7 +418,9 @@ def calibrate(checkpoint: Path = CHECKPOINT, per_group: int = 32, seed: int = 20
     trace = jax.jit(trace_campaigns, static_argnums=(0, 1))(
         agent, agent.family, held_out.campaigns, held_out.optimum, jax.random.key(seed)
     )
-    statistics = ood_statistics(trace) | {"campaigns": int(trace.nll.shape[0]), "seed": seed}
+    scales = ood.training_lengthscales(agent.family)
+    statistics = ood.statistics(np.asarray(trace.action), np.asarray(trace.outcome), scales)
+    statistics |= {"campaigns": int(trace.outcome.shape[0]), "seed": seed}
     card_path = Path(checkpoint).with_suffix(".json")
     card = json.loads(card_path.read_text())
     card["ood_statistics"] = statistics

@@ -38,6 +38,7 @@ from agents.base import (
     padded_to_power_of_two,
     requested_reward_mode,
 )
+from agents.belief import ood
 from agents.networks.heads import Gaussian, box_log_prob, gaussian_entropy, gaussian_kl
 from agents.networks.model import BeliefAgentNet, initial_carry, params_from_bytes
 from agents.planning.batch import absorb_live, padded_rows
@@ -122,6 +123,9 @@ class _Trained(Agent):
     """Shared loading, belief (de)serialisation, update, planning and summaries."""
 
     checkpoint: ClassVar[str]
+    # What the belief keeps for the OOD score; part of the version, since a snapshot of
+    # another layout must be replayed.
+    ood_keys: ClassVar[tuple[str, ...]] = ("nll",)
 
     def __init__(self, directory: Path = CHECKPOINTS, prior: str | None = None):
         weights, card_path = checkpoint_paths(self.checkpoint, Path(directory))
@@ -133,7 +137,7 @@ class _Trained(Agent):
         self.pool_model = pool_model(self.planning)
         self.prior = prior or self.family.groups[0].prior
         self.ood = self.card["ood_statistics"]
-        self.version = self.card["date"]
+        self.version = f"{self.card['date']}+{'-'.join(self.ood_keys)}"
         self._carry_tree = jax.tree.structure(initial_carry(net_config))
         self._initial = jax.jit(self.planning.initial, static_argnums=1)
         self._update = jax.jit(self._update_fn)
@@ -159,7 +163,7 @@ class _Trained(Agent):
 
     # --- belief <-> hyper-state ---------------------------------------------------------
     def _belief_arrays(self, hyper: HyperState, previous: Gaussian) -> dict:
-        """The belief dict of a hyper-state (traceable; ``nll`` is kept outside)."""
+        """The belief dict of a hyper-state (traceable; ``ood_keys`` are kept outside)."""
         belief = {f"carry_{i}": c for i, c in enumerate(jax.tree.leaves(hyper.carry))}
         belief.update(
             mean=hyper.belief.mean,
@@ -193,7 +197,7 @@ class _Trained(Agent):
         hyper = self._initial(self.params, self.group(space), best_found)
         belief = jax.device_get(self._belief_arrays(hyper, hyper.belief))
         mode = "best_found" if best_found else "cumulative"
-        return {**belief, "nll": np.zeros((0,), np.float32), "reward": np.array(mode)}
+        return {**belief, **self._empty_ood_memory(), "reward": np.array(mode)}
 
     def _synced(self, space: DesignSpace, belief: Belief) -> Belief:
         """Honour a ``reward`` key changed before the first observation (the harness and
@@ -211,13 +215,20 @@ class _Trained(Agent):
 
     def update(self, space: DesignSpace, belief: Belief, x: np.ndarray, y: float) -> Belief:
         belief = self._synced(space, belief)
-        state = {k: v for k, v in belief.items() if k not in ("nll", "reward")}
+        state = {k: v for k, v in belief.items() if k not in ("reward", *self.ood_keys)}
         outcome = self.outcome_in(space, y)
-        new, nll = jax.device_get(
-            self._update(self.params, state, self.action_vector(space, x), outcome)
-        )
+        action = self.action_vector(space, x)
+        new, nll = jax.device_get(self._update(self.params, state, action, outcome))
+        memory = self._ood_memory(belief, int(state["t"]), action, outcome, nll)
+        return {**new, **memory, "reward": belief["reward"]}
+
+    def _empty_ood_memory(self) -> dict[str, np.ndarray]:
+        return {"nll": np.zeros((0,), np.float32)}
+
+    def _ood_memory(self, belief: Belief, t: int, action, outcome, nll) -> dict[str, np.ndarray]:
+        """The last ``window`` predictive NLLs, the newest appended."""
         recent = np.append(belief["nll"], np.float32(nll))[-self.ood["window"] :]
-        return {**new, "nll": recent.astype(np.float32), "reward": belief["reward"]}
+        return {"nll": recent.astype(np.float32)}
 
     def outcome_in(self, space: DesignSpace, y: float) -> np.float32:
         return np.float32(self.standardise(space, y))
@@ -373,7 +384,7 @@ class _Trained(Agent):
         )
 
     def ood_score(self, belief: Belief) -> float:
-        """Recent predictive surprise, standardised against in-prior campaigns at that step."""
+        """Mean recent predictive NLL, standardised against in-prior campaigns at that step."""
         recent = np.asarray(belief["nll"])
         if recent.size == 0:
             return 0.0
@@ -386,6 +397,7 @@ class VariBAsEDAgent(_Trained):
     checkpoint = "varibased"
     description = "meta-trained belief model (S5, Gaussian belief) + belief-SMC planner"
     design_spaces = "1-4 continuous/integer parameters, or a pool of such candidates"
+    ood_keys = ood.RING_KEYS  # the GP-evidence score of ``agents.belief.ood``
 
     def unsupported_reason(self, space: DesignSpace) -> str | None:
         if any(p.type == "categorical" for p in space.parameters):
@@ -393,6 +405,15 @@ class VariBAsEDAgent(_Trained):
         if space.frame_dim > self.family.action_dim:
             return f"{self.id} was trained for up to {self.family.action_dim} parameters"
         return None
+
+    def _empty_ood_memory(self) -> dict[str, np.ndarray]:
+        return ood.empty_ring(self.family.action_dim, self.ood["window"])
+
+    def _ood_memory(self, belief: Belief, t: int, action, outcome, nll) -> dict[str, np.ndarray]:
+        return ood.remember(belief, t, action, outcome)
+
+    def ood_score(self, belief: Belief) -> float:
+        return ood.score(self.ood, belief)
 
 
 class VariBAsEDBanditAgent(_Trained):
@@ -421,3 +442,21 @@ class VariBAsEDBanditAgent(_Trained):
 
     def init_belief(self, space: DesignSpace, seed: int, reward: str = "cumulative") -> Belief:
         return super().init_belief(space, seed, reward)
+
+
+def calibrate(directory: Path = CHECKPOINTS, name: str = "varibased") -> dict:
+    """Recompute the OOD statistics of a shipped card from its checkpoint (what ``basil
+    train`` writes at the end of training), for a score changed since it was trained."""
+    from agents.training.train import HELD_OUT_SEED, ood_statistics
+    from agents.training.varibased import VariBAsEDConfig
+
+    agent = {a.checkpoint: a for a in (VariBAsEDAgent, VariBAsEDBanditAgent)}[name](directory)
+    smc = VariBAsEDConfig(**agent.card["hyperparameters"]).smc()
+    statistics = ood_statistics(agent.planning, smc, agent.params, seed=HELD_OUT_SEED)
+    card_path = checkpoint_paths(name, Path(directory))[1]
+    card_path.write_text(json.dumps(agent.card | {"ood_statistics": statistics}, indent=2) + "\n")
+    return statistics
+
+
+if __name__ == "__main__":
+    print(json.dumps(calibrate(), indent=2))

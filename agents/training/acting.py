@@ -185,14 +185,21 @@ def bandit_belief_gap(
     return jnp.stack(gaps)
 
 
-OOD_WINDOW = 5  # recent observations the OOD score averages over
+OOD_WINDOW = 5  # recent observations the predictive-NLL OOD score averages over
+
+
+class Surprise(NamedTuple):
+    """Policy campaigns [C, T] and how surprising each outcome was to the belief."""
+
+    nll: jax.Array  # predictive NLL of each outcome under the belief held just before it
+    action: jax.Array  # [C, T, A] network actions (frame points, padded)
+    outcome: jax.Array  # standardised outcomes
 
 
 @functools.partial(jax.jit, static_argnames=("planning", "smc"))
-def surprise(planning: BeliefPlanning, smc: SMCConfig, params, task_keys, key) -> jax.Array:
-    """Negative predictive log-likelihood [C, T] of each outcome under the belief held just
-    before it, along campaigns (cumulative mode, every group) that act with the policy
-    prior (cheap, no search)."""
+def surprise(planning: BeliefPlanning, smc: SMCConfig, params, task_keys, key) -> Surprise:
+    """Campaigns (cumulative mode, every group) that act with the policy prior (cheap, no
+    search), with the predictive NLL of each outcome."""
 
     def policy(act_key, hyper):
         return act(planning, smc, params, act_key, hyper, search=False).action
@@ -207,7 +214,8 @@ def surprise(planning: BeliefPlanning, smc: SMCConfig, params, task_keys, key) -
         return -log_prob(params, keys, hyper, action, outcome)
 
     keys = jax.random.split(key, outcomes.shape[1])
-    return jax.vmap(step_nll)(keys, acted_on, actions, outcomes.T).T
+    nll = jax.vmap(step_nll)(keys, acted_on, actions, outcomes.T).T
+    return Surprise(nll, jnp.swapaxes(actions, 0, 1), outcomes)
 
 
 def windowed_mean(nll: jax.Array, window: int = OOD_WINDOW) -> jax.Array:

@@ -30,7 +30,9 @@ import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
+from agents.belief import ood
 from agents.networks.model import NetworkConfig, params_to_bytes
+from agents.planning.smc import SMCConfig
 from agents.training.acting import (
     OOD_WINDOW,
     bandit_belief_gap,
@@ -39,6 +41,7 @@ from agents.training.acting import (
     surprise,
     windowed_mean,
 )
+from agents.training.belief_model import BeliefPlanning
 from agents.training.tasks import TaskFamily, bandit_family, continuous_family
 from agents.training.varibased import TrainState, VariBAsED, VariBAsEDConfig
 
@@ -277,7 +280,7 @@ def train(
         },
         "held_out": {"seed": HELD_OUT_SEED, "tasks_per_cell": eval_tasks, "regret": best.held_out},
         "learning_curve": _learning_curve(history),
-        "ood_statistics": ood_statistics(alg, best.params),
+        "ood_statistics": ood_statistics(alg.planning, alg.config.smc(), best.params),
     }
     if family.outcome_kind == "bernoulli":
         card["belief_gap"] = belief_gap(alg, best.params)
@@ -311,14 +314,24 @@ def belief_gap(alg: VariBAsED, params, tasks: int = 64, seed: int = HELD_OUT_SEE
     }
 
 
-def ood_statistics(alg: VariBAsED, params, tasks: int = 64, seed: int = HELD_OUT_SEED) -> dict:
-    """In-prior mean and std, per step, of the windowed predictive NLL (the OOD score's
-    reference: the hosted agent standardises a campaign's value against these)."""
+def ood_statistics(
+    planning: BeliefPlanning, smc: SMCConfig, params, tasks: int = 64, seed: int = HELD_OUT_SEED
+) -> dict:
+    """The OOD score's in-prior reference, per step, from policy campaigns on held-out tasks
+    (the hosted agent standardises a campaign's score against it): the GP-evidence surprise
+    of the recent observations (``agents.belief.ood``), or for binary outcomes, which a GP
+    does not model, the windowed predictive NLL."""
     task_keys = jax.random.split(jax.random.key(seed + 7919), tasks)
-    nll = surprise(alg.planning, alg.config.smc(), params, task_keys, jax.random.key(seed))
-    scores = np.asarray(windowed_mean(nll))
+    campaigns = surprise(planning, smc, params, task_keys, jax.random.key(seed))
+    provenance = {"campaigns": int(campaigns.outcome.shape[0]), "seed": seed}
+    if planning.family.outcome_kind != "bernoulli":
+        scales = ood.training_lengthscales(planning.family)
+        observed = np.asarray(campaigns.action), np.asarray(campaigns.outcome)
+        return ood.statistics(*observed, scales) | provenance
+    scores = np.asarray(windowed_mean(campaigns.nll))
     return {
+        "score": "predictive-nll",
         "window": OOD_WINDOW,
         "mean": [round(float(v), 5) for v in np.mean(scores, axis=0)],
         "std": [round(float(v), 5) for v in np.maximum(np.std(scores, axis=0), 1e-3)],
-    }
+    } | provenance

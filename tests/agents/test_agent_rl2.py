@@ -12,6 +12,7 @@ from agents.trained.rl2 import RL2Agent, calibrate
 from agents.training import rl2
 from agents.training.ppo import PPOConfig, generalized_advantages, ppo_losses
 from agents.training.tasks import feature_vector
+from tests.agents.ood_checks import assert_ring_score_matches_trace
 
 TINY = rl2.RL2Config(
     priors=("fourier",),
@@ -207,30 +208,10 @@ def test_hosted_agent_replay_rebuilds_the_identical_belief(trained):
         assert first[name].dtype == restored[name].dtype
 
 
-def test_hosted_agent_ood_score_averages_the_recent_predictive_nll(trained):
-    """``nll`` keeps the last ``ood_window`` NLLs of y_t under the belief before y_t."""
+def test_hosted_agent_ood_score_is_the_calibrated_surprise_of_its_recent_observations(trained):
     agent = RL2Agent(trained[0])
-    space = _space(1)
-    g = agent.group(space)
-    belief = agent.init_belief(space, seed=0)
-    rng = np.random.default_rng(4)
-    nlls = []
-    for t in range(agent.ood_window + 1):  # one more than fits: the oldest is overwritten
-        x, y = rng.uniform(size=1), float(rng.normal())
-        outcome = jnp.float32((y - g.outcome_mean) / g.outcome_std)
-        action = jnp.asarray(agent.action_vector(space, x))
-        log_prob = agent.planning.predictive_log_prob(
-            agent.params, jax.random.key(t), agent.hyper_state(space, belief), action, outcome
-        )
-        nlls.append(-float(log_prob))
-        belief = agent.update(space, belief, x, y)
-        recent = nlls[-agent.ood_window :]
-        np.testing.assert_allclose(
-            np.sort(belief["nll"][: len(recent)]), np.sort(recent), rtol=1e-5, atol=1e-5
-        )
-        step = min(t + 1, len(agent.ood["mean"]))  # past the calibrated horizon: its last step
-        expected = (np.mean(recent) - agent.ood["mean"][step - 1]) / agent.ood["std"][step - 1]
-        assert agent.ood_score(belief) == pytest.approx(expected, rel=1e-4, abs=1e-4)
+    assert agent.ood["score"] == "gp-evidence" and agent.ood["campaigns"] == 4 * 2
+    assert_ring_score_matches_trace(agent, _space(1))
 
 
 def test_hosted_agent_pool_proposals_are_distinct_and_unused(trained):

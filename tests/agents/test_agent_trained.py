@@ -9,6 +9,7 @@ from agents.base import PlanningBudget, dumps_belief, loads_belief
 from agents.space import DesignSpace
 from agents.trained.varibased import VariBAsEDAgent, VariBAsEDBanditAgent, available
 from simulators import fourier
+from tests.agents.ood_checks import assert_ring_score_matches_trace
 
 SMALL = PlanningBudget(particles=8, depth=2)
 
@@ -55,6 +56,16 @@ def test_fourier_campaign_of_five_steps(continuous_agent):
     twice = agent.update(space, belief, np.array([0.5]), 1.0)
     for k in again:
         np.testing.assert_array_equal(again[k], twice[k])
+
+
+def test_continuous_ood_score_is_the_calibrated_surprise_of_its_recent_observations(
+    continuous_agent,
+):
+    space = DesignSpace.build(
+        [{"name": f"x{i}", "type": "continuous", "low": 0, "high": 1} for i in range(3)]
+    )
+    assert continuous_agent.ood["score"] == "gp-evidence"
+    assert_ring_score_matches_trace(continuous_agent, space)
 
 
 def test_batches_with_pending_experiments_and_pools(continuous_agent):
