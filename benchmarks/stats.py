@@ -89,3 +89,29 @@ def mean_se(sample: np.ndarray) -> dict[str, float]:
 def intervals_overlap(a: dict[str, float], b: dict[str, float]) -> bool:
     """Whether two summaries' [lo, hi] intervals intersect (the comparison target)."""
     return a["lo"] <= b["hi"] and b["lo"] <= a["hi"]
+
+
+def auroc(in_prior: np.ndarray, out_of_prior: np.ndarray, axis: int = -1) -> np.ndarray:
+    """P(score_out > score_in), ties counted half: the Mann-Whitney U over n m, from ranks
+    (vectorised over leading axes for the bootstrap)."""
+    n, m = in_prior.shape[axis], out_of_prior.shape[axis]
+    ranks = stats.rankdata(np.concatenate([in_prior, out_of_prior], axis=axis), axis=axis)
+    out_ranks = np.take(ranks, np.arange(n, n + m), axis=axis).sum(axis=axis)
+    return (out_ranks - m * (m + 1) / 2) / (n * m)
+
+
+def auroc_interval(
+    in_prior: np.ndarray, out_of_prior: np.ndarray, confidence: float = CONFIDENCE
+) -> Interval:
+    """``auroc`` with its BCa interval, both samples resampled independently."""
+    result = stats.bootstrap(
+        (np.asarray(in_prior, float), np.asarray(out_of_prior, float)),
+        auroc,
+        confidence_level=confidence,
+        n_resamples=2000,
+        vectorized=True,
+        rng=np.random.default_rng(0),
+    )
+    lo, hi = result.confidence_interval
+    estimate = auroc(np.asarray(in_prior), np.asarray(out_of_prior))
+    return Interval(float(estimate), float(lo), float(hi))

@@ -59,3 +59,14 @@ def test_standard_error_and_mean_summaries():
     assert not stats.intervals_overlap({"lo": 0, "hi": 1}, {"lo": 1.5, "hi": 2})
     with pytest.raises(ValueError, match="empty"):
         stats.bootstrap_interval(np.array([]))
+
+
+def test_auroc_counts_ties_half_and_its_interval_covers_it():
+    rng = np.random.default_rng(0)
+    in_prior, out_of_prior = rng.integers(0, 5, 40).astype(float), rng.integers(1, 6, 30) * 1.0
+    pairs = out_of_prior[None, :] - in_prior[:, None]
+    expected = (pairs > 0).mean() + 0.5 * (pairs == 0).mean()
+    assert stats.auroc(in_prior, out_of_prior) == pytest.approx(expected)
+    interval = stats.auroc_interval(in_prior, out_of_prior)
+    assert interval.lo < interval.estimate < interval.hi
+    assert stats.auroc(in_prior, in_prior + 10.0) == 1.0
