@@ -141,6 +141,7 @@ class _Trained(Agent):
         self._carry_tree = jax.tree.structure(initial_carry(net_config))
         self._initial = jax.jit(self.planning.initial, static_argnums=1)
         self._update = jax.jit(self._update_fn)
+        self._nll = jax.jit(self._nll_fn)
         self._fantasise = jax.jit(self._fantasise_fn)
         self._fantasise_all = jax.jit(self._fantasise_all_fn)
         self._moments = jax.jit(self._moments_fn)
@@ -208,25 +209,32 @@ class _Trained(Agent):
     # --- update -------------------------------------------------------------------------
     def _update_fn(self, params, belief: dict, action_vec, outcome):
         hyper = self._hyper(belief)
-        key = jax.random.fold_in(jax.random.key(0), hyper.features.t)
-        nll = -self.planning.predictive_log_prob(params, key, hyper, action_vec, outcome)
         new = self.planning.absorb(params, hyper, action_vec, outcome)
-        return self._belief_arrays(new, hyper.belief), nll
+        return self._belief_arrays(new, hyper.belief)
+
+    def _nll_fn(self, params, belief: dict, action_vec, outcome):
+        """Predictive NLL of the outcome under the belief before it (latent samples keyed by
+        the step: a replay draws the same ones)."""
+        hyper = self._hyper(belief)
+        key = jax.random.fold_in(jax.random.key(0), hyper.features.t)
+        return -self.planning.predictive_log_prob(params, key, hyper, action_vec, outcome)
 
     def update(self, space: DesignSpace, belief: Belief, x: np.ndarray, y: float) -> Belief:
         belief = self._synced(space, belief)
         state = {k: v for k, v in belief.items() if k not in ("reward", *self.ood_keys)}
         outcome = self.outcome_in(space, y)
         action = self.action_vector(space, x)
-        new, nll = jax.device_get(self._update(self.params, state, action, outcome))
-        memory = self._ood_memory(belief, int(state["t"]), action, outcome, nll)
+        new = jax.device_get(self._update(self.params, state, action, outcome))
+        memory = self._ood_memory(belief, state, action, outcome)
         return {**new, **memory, "reward": belief["reward"]}
 
     def _empty_ood_memory(self) -> dict[str, np.ndarray]:
         return {"nll": np.zeros((0,), np.float32)}
 
-    def _ood_memory(self, belief: Belief, t: int, action, outcome, nll) -> dict[str, np.ndarray]:
-        """The last ``window`` predictive NLLs, the newest appended."""
+    def _ood_memory(self, belief: Belief, state: dict, action, outcome) -> dict[str, np.ndarray]:
+        """The last ``window`` predictive NLLs, the newest appended (``state``: the belief's
+        arrays before the observation)."""
+        nll = jax.device_get(self._nll(self.params, state, action, outcome))
         recent = np.append(belief["nll"], np.float32(nll))[-self.ood["window"] :]
         return {"nll": recent.astype(np.float32)}
 
@@ -409,8 +417,8 @@ class VariBAsEDAgent(_Trained):
     def _empty_ood_memory(self) -> dict[str, np.ndarray]:
         return ood.empty_ring(self.family.action_dim, self.ood["window"])
 
-    def _ood_memory(self, belief: Belief, t: int, action, outcome, nll) -> dict[str, np.ndarray]:
-        return ood.remember(belief, t, action, outcome)
+    def _ood_memory(self, belief: Belief, state: dict, action, outcome) -> dict[str, np.ndarray]:
+        return ood.remember(belief, int(state["t"]), action, outcome)
 
     def ood_score(self, belief: Belief) -> float:
         return ood.score(self.ood, belief)
