@@ -10,6 +10,11 @@ start with and without the persistent compilation cache, against a real ``basil 
   with ``BASIL_MERGE_PROPOSALS`` off and on; each time the load waits until the server's
   warm-up is done (``basil_warm_up_running`` is 0), and a warm-up round of requests
   precedes every measurement.
+- Arrivals (``--rates``): the same 32 campaigns, but as a lab sends them: each campaign's
+  proposals arrive at Poisson times (open loop) at a total rate of R per second, whether or
+  not earlier answers have come back. Latency counts from the scheduled arrival, so a
+  request that waits for its campaign's previous one is charged the wait (no coordinated
+  omission). Each rate runs ``--arrival-seconds``; both merging settings, same arrivals.
 - Cold start: time from spawning ``basil serve`` (warm-up off) to the answer of the first
   proposal on an existing campaign, once with an empty compilation cache, once with the
   cache that first run filled.
@@ -105,9 +110,56 @@ def _load(server: ServerProcess, campaigns: list[str], repeats: int) -> dict:
             **_percentiles([s for client_s in latencies for s in client_s])}
 
 
-def load_runs(root: Path, agent: str, repeats: int, console: Console) -> list[dict]:
+def arrival_times(campaigns: int, rate: float, seconds: float, seed: int) -> list[np.ndarray]:
+    """Per campaign, Poisson arrival offsets (s) of a total ``rate`` per second."""
+    rng = np.random.default_rng(seed)
+    per_campaign = rate / campaigns
+    times = []
+    for _ in range(campaigns):
+        gaps = rng.exponential(1.0 / per_campaign, size=int(3 * per_campaign * seconds) + 10)
+        arrivals = np.cumsum(gaps)
+        times.append(arrivals[arrivals < seconds])
+    return times
+
+
+def _arrivals(server: ServerProcess, campaigns: list[str], rate: float, seconds: float) -> dict:
+    """Open-loop load at ``rate`` proposals/s over all campaigns (see the module docstring)."""
+    schedule = arrival_times(len(campaigns), rate, seconds, seed=int(rate))
+    latencies: list[list[float]] = [[] for _ in campaigns]
+    barrier = threading.Barrier(len(campaigns) + 1)
+    origin: list[float] = []
+
+    def robot(index: int) -> None:
+        with BasilClient(server.base_url, server.admin_key, timeout=120.0) as client:
+            client.get_campaign(campaigns[index])
+            barrier.wait()
+            for offset in schedule[index]:
+                due = origin[0] + offset
+                time.sleep(max(0.0, due - time.perf_counter()))
+                experiments = client.propose(campaigns[index], 1)["experiments"]
+                latencies[index].append(time.perf_counter() - due)
+                client.cancel_experiment(campaigns[index], experiments[0]["id"])
+
+    threads = [threading.Thread(target=robot, args=(i,)) for i in range(len(campaigns))]
+    for thread in threads:
+        thread.start()
+    calls_before, planned_before = _planner_batches(server)
+    origin.append(time.perf_counter() + 0.2)
+    barrier.wait()
+    for thread in threads:
+        thread.join()
+    wall = time.perf_counter() - origin[0]
+    calls, planned = _planner_batches(server)
+    total = sum(len(t) for t in schedule)
+    return {"rate": rate, "proposals": total, "achieved_per_s": total / wall,
+            "mean_batch": (planned - planned_before) / max(calls - calls_before, 1.0),
+            **_percentiles([s for client_s in latencies for s in client_s])}
+
+
+def load_runs(root: Path, agent: str, repeats: int, rates: list[float], arrival_seconds: float,
+              console: Console) -> tuple[list[dict], list[dict]]:
     data_dir = root / "load"
-    rows = []
+    rows, arrival_rows = [], []
     for merge in (False, True):
         env = {"BASIL_MERGE_PROPOSALS": str(merge).lower(), "BASIL_WARM_UP": "true"}
         with ServerProcess(data_dir, env=env) as server:
@@ -121,7 +173,11 @@ def load_runs(root: Path, agent: str, repeats: int, console: Console) -> list[di
                 row = {"merge": merge, **_load(server, campaigns[:clients], repeats)}
                 console.log(row)
                 rows.append(row)
-    return rows
+            for rate in rates:
+                row = {"merge": merge, **_arrivals(server, campaigns, rate, arrival_seconds)}
+                console.log(row)
+                arrival_rows.append(row)
+    return rows, arrival_rows
 
 
 def _first_proposal_s(data_dir: Path, cache_dir: Path, campaign: str | None, agent: str):
@@ -160,12 +216,17 @@ def main() -> None:
     parser.add_argument("--json", type=Path, required=True)
     parser.add_argument("--repeats", type=int, default=10, help="proposals per client")
     parser.add_argument("--agent", default="gp-ei")
+    parser.add_argument("--rates", default="8,16,32",
+                        help="open-loop total arrival rates, proposals/s ('' for none)")
+    parser.add_argument("--arrival-seconds", type=float, default=20.0)
     args = parser.parse_args()
+    rates = [float(r) for r in args.rates.split(",") if r]
     console = Console()
     load_before = os.getloadavg()
     with tempfile.TemporaryDirectory(prefix="basil-load-") as tmp:
         root = Path(tmp)
-        rows = load_runs(root, args.agent, args.repeats, console)
+        rows, arrival_rows = load_runs(root, args.agent, args.repeats, rates,
+                                       args.arrival_seconds, console)
         cold = cold_start(root, args.agent)
     ratios = summarise(rows)
     merged_32 = next(r for r in rows if r["merge"] and r["clients"] == 32)
@@ -177,7 +238,8 @@ def main() -> None:
                                 "met": ratios["throughput_ratio_32"]
                                 >= TARGETS["throughput_ratio_32"]},
     }
-    result = {"agent": args.agent, "repeats": args.repeats, "load": rows, "ratios": ratios,
+    result = {"agent": args.agent, "repeats": args.repeats, "load": rows,
+              "arrivals": arrival_rows, "ratios": ratios,
               "cold_start": cold, "targets": checks, "machine": platform.platform(),
               "cpus": os.cpu_count(), "load_average_before": load_before,
               "load_average_after": os.getloadavg()}
@@ -191,6 +253,15 @@ def main() -> None:
         table.add_row(str(r["merge"]), str(r["clients"]), f"{r['p50_ms']:.1f}",
                       f"{r['p99_ms']:.1f}", f"{r['per_s']:.1f}", f"{r['mean_batch']:.1f}")
     console.print(table)
+    if arrival_rows:
+        arrivals = Table(title=f"open-loop Poisson arrivals over {max(CONCURRENCY)} campaigns, "
+                         f"{args.arrival_seconds:.0f} s per rate")
+        for column in ("merge", "rate /s", "achieved /s", "p50 ms", "p99 ms", "mean batch"):
+            arrivals.add_column(column, justify="right")
+        for r in arrival_rows:
+            arrivals.add_row(str(r["merge"]), f"{r['rate']:.0f}", f"{r['achieved_per_s']:.1f}",
+                             f"{r['p50_ms']:.1f}", f"{r['p99_ms']:.1f}", f"{r['mean_batch']:.1f}")
+        console.print(arrivals)
     ratio_table = Table(title="merging / no merging (same run)")
     for column in ("clients", "throughput ratio", "p99 ratio"):
         ratio_table.add_column(column, justify="right")
