@@ -3,6 +3,10 @@
 import os
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# No warm-up compile of every hosted agent at each app start, in process or in a server
+# process: on two cores it competed with the tests for a core for tens of seconds per start,
+# and a stopping app waited for it. ``test_svc_executor`` runs the warm-up itself.
+os.environ.setdefault("BASIL_WARM_UP", "false")
 
 from hypothesis import settings  # noqa: E402
 

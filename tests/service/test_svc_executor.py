@@ -219,6 +219,26 @@ def test_warm_up_work_waits_until_no_request_does():
     assert order == ["request", "warm-up"]
 
 
+class _RecordingAgent(RandomAgent):
+    """Random proposals through its own ``propose_many`` (so merged), recording each call
+    as (batch size, observations in the belief)."""
+
+    def __init__(self):
+        self.calls: list[tuple[int, int]] = []
+
+    def propose_many(self, requests):
+        self.calls.append((len(requests), len(requests[0].belief["y"])))
+        return [self.propose(*request) for request in requests]
+
+
+@pytest.mark.parametrize("merge", [False, True])
+def test_warm_up_plans_every_typical_shape_and_merged_batch_size(merge):
+    agent = _RecordingAgent()
+    executor.PlannerThread(merge).start_warm_up([agent]).join()
+    sizes = [1, 2, 4, 8, 16, 32] if merge else [1]
+    assert agent.calls == [(s, n) for n in executor.WARM_UP_OBSERVATIONS for s in sizes]
+
+
 def test_the_compilation_cache_directory_gets_populated(tmp_path):
     from jax.experimental.compilation_cache import compilation_cache
 
