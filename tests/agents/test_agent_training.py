@@ -173,16 +173,17 @@ def test_learning_curve_keeps_every_held_out_record():
     assert [r["iteration"] for r in curve] == sorted(r["iteration"] for r in curve)
 
 
-def test_train_ships_the_best_held_out_evaluation(tmp_path, monkeypatch):
+def test_train_ships_the_best_held_out_evaluation(bandit_run, tmp_path, monkeypatch):
     """The checkpoint holds the parameters of the evaluation with the lowest held-out regret,
     not the last iterate, and the model card says which iteration that was."""
     from agents.networks.model import params_from_bytes as load_params
     from agents.training import train as train_module
 
-    family = bandit_family(arms=(2,), horizon=10)
+    alg = bandit_run[0]  # train() starts afresh from its init; its compiled step is reused
     monkeypatch.setattr(
-        train_module, "preset", lambda agent, particles, depth: (family, TINY, TINY_NET)
+        train_module, "preset", lambda agent, particles, depth: (alg.family, TINY, TINY_NET)
     )
+    monkeypatch.setattr(train_module, "VariBAsED", lambda net, family, config: alg)
     scripted = iter([3.0, 1.0, 2.0])
     seen = []
 
@@ -191,7 +192,7 @@ def test_train_ships_the_best_held_out_evaluation(tmp_path, monkeypatch):
         return {"bandit-2-cumulative": {"simple_regret": 0.0, "cumulative_regret": next(scripted)}}
 
     monkeypatch.setattr(train_module, "evaluate", scripted_evaluate)
-    steps_per_iteration = 2 * TINY.unroll  # envs_per_group x groups x unroll
+    steps_per_iteration = alg.num_envs * TINY.unroll
     path = train_module.train(
         agent="varibased-bandit", steps=6 * steps_per_iteration, minutes=30.0, eval_every=2,
         out_dir=tmp_path / "out", work_dir=tmp_path / "work",
