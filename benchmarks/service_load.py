@@ -9,7 +9,9 @@ start with and without the persistent compilation cache, against a real ``basil 
   throughput (proposals per second of wall time, cancels included). The server is restarted
   with ``BASIL_MERGE_PROPOSALS`` off and on; each time the load waits until the server's
   warm-up is done (``basil_warm_up_running`` is 0), and a warm-up round of requests
-  precedes every measurement.
+  precedes every measurement. Each row also gives, per proposal (its cancel included), the
+  server process's CPU time and the planner's wall time, and the share of the run the
+  planner was busy: merging can only shrink the planner's part of a proposal's cost.
 - Arrivals (``--rates``): the same 32 campaigns, but as a lab sends them: each campaign's
   proposals arrive at Poisson times (open loop) at a total rate of R per second, whether or
   not earlier answers have come back. Latency counts from the scheduled arrival, so a
@@ -68,13 +70,28 @@ def _seeded_campaign(client: BasilClient, agent: str, seed: int) -> str:
     return cid
 
 
-def _planner_batches(server: ServerProcess) -> tuple[float, float]:
-    """(planner calls, experiments planned) so far, from the server's ``/metrics``."""
+def _usage(server: ServerProcess) -> dict[str, float]:
+    """Counters of the server so far: planner calls, experiments planned and planner wall
+    seconds (its ``/metrics``), and the server process's CPU seconds (Linux ``/proc``)."""
     totals = server.metric_totals()
-    return (
-        totals.get("basil_planner_batch_size_count", 0.0),
-        totals.get("basil_planner_batch_size_sum", 0.0),
-    )
+    stat = Path(f"/proc/{server.process.pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return {
+        "calls": totals.get("basil_planner_batch_size_count", 0.0),
+        "planned": totals.get("basil_planner_batch_size_sum", 0.0),
+        "planner_s": totals.get("basil_planner_duration_seconds_sum", 0.0),
+        "cpu_s": (int(stat[11]) + int(stat[12])) / os.sysconf("SC_CLK_TCK"),
+    }
+
+
+def _usage_between(before: dict, after: dict, proposals: int, wall: float) -> dict:
+    """Per proposal cycle (a proposal and its cancel): the mean merged batch, the server's
+    CPU time and the planner's wall time; and the share of the run the planner was busy.
+    Merging can only shrink the planner's part: these say how much there is to shrink."""
+    d = {k: after[k] - before[k] for k in before}
+    return {"mean_batch": d["planned"] / max(d["calls"], 1.0),
+            "server_cpu_ms": 1000.0 * d["cpu_s"] / proposals,
+            "planner_ms": 1000.0 * d["planner_s"] / proposals,
+            "planner_busy": d["planner_s"] / wall}
 
 
 def _load(server: ServerProcess, campaigns: list[str], repeats: int) -> dict:
@@ -97,16 +114,15 @@ def _load(server: ServerProcess, campaigns: list[str], repeats: int) -> dict:
     threads = [threading.Thread(target=robot, args=(i,)) for i in range(clients)]
     for thread in threads:
         thread.start()
-    calls_before, planned_before = _planner_batches(server)
+    before = _usage(server)
     barrier.wait()
     start = time.perf_counter()
     for thread in threads:
         thread.join()
     wall = time.perf_counter() - start
-    calls, planned = _planner_batches(server)
     total = clients * repeats
     return {"clients": clients, "proposals": total, "seconds": wall, "per_s": total / wall,
-            "mean_batch": (planned - planned_before) / max(calls - calls_before, 1.0),
+            **_usage_between(before, _usage(server), total, wall),
             **_percentiles([s for client_s in latencies for s in client_s])}
 
 
@@ -143,16 +159,15 @@ def _arrivals(server: ServerProcess, campaigns: list[str], rate: float, seconds:
     threads = [threading.Thread(target=robot, args=(i,)) for i in range(len(campaigns))]
     for thread in threads:
         thread.start()
-    calls_before, planned_before = _planner_batches(server)
+    before = _usage(server)
     origin.append(time.perf_counter() + 0.2)
     barrier.wait()
     for thread in threads:
         thread.join()
     wall = time.perf_counter() - origin[0]
-    calls, planned = _planner_batches(server)
     total = sum(len(t) for t in schedule)
     return {"rate": rate, "proposals": total, "achieved_per_s": total / wall,
-            "mean_batch": (planned - planned_before) / max(calls - calls_before, 1.0),
+            **_usage_between(before, _usage(server), total, wall),
             **_percentiles([s for client_s in latencies for s in client_s])}
 
 
@@ -247,11 +262,14 @@ def main() -> None:
     args.json.write_text(json.dumps(result, indent=2))
 
     table = Table(title=f"proposal load, {args.agent}, single proposals, own campaign each")
-    for column in ("merge", "clients", "p50 ms", "p99 ms", "proposals/s", "mean batch"):
+    for column in ("merge", "clients", "p50 ms", "p99 ms", "proposals/s", "mean batch",
+                   "server CPU ms", "planner ms", "planner busy"):
         table.add_column(column, justify="right")
     for r in rows:
         table.add_row(str(r["merge"]), str(r["clients"]), f"{r['p50_ms']:.1f}",
-                      f"{r['p99_ms']:.1f}", f"{r['per_s']:.1f}", f"{r['mean_batch']:.1f}")
+                      f"{r['p99_ms']:.1f}", f"{r['per_s']:.1f}", f"{r['mean_batch']:.1f}",
+                      f"{r['server_cpu_ms']:.1f}", f"{r['planner_ms']:.1f}",
+                      f"{r['planner_busy']:.0%}")
     console.print(table)
     if arrival_rows:
         arrivals = Table(title=f"open-loop Poisson arrivals over {max(CONCURRENCY)} campaigns, "
