@@ -139,12 +139,15 @@ class _Trained(Agent):
         self.ood = self.card["ood_statistics"]
         self.version = f"{self.card['date']}+{'-'.join(self.ood_keys)}"
         self._carry_tree = jax.tree.structure(initial_carry(net_config))
-        self._initial = jax.jit(self.planning.initial, static_argnums=1)
-        self._update = jax.jit(self._update_fn)
-        self._nll = jax.jit(self._nll_fn)
-        self._fantasise = jax.jit(self._fantasise_fn)
-        self._fantasise_all = jax.jit(self._fantasise_all_fn)
-        self._moments = jax.jit(self._moments_fn)
+        # Parameters bound as constants (as in rl2): the checkpoint's leaves are host arrays,
+        # and passing them made every call copy them to the device, half of an update's time.
+        bound = functools.partial
+        self._initial = jax.jit(bound(self.planning.initial, self.params), static_argnums=0)
+        self._update = jax.jit(bound(self._update_fn, self.params))
+        self._nll = jax.jit(bound(self._nll_fn, self.params))
+        self._fantasise = jax.jit(bound(self._fantasise_fn, self.params))
+        self._fantasise_all = jax.jit(bound(absorb_live, self._fantasise))
+        self._moments = jax.jit(bound(self._moments_fn, self.params))
 
     # --- frame <-> network --------------------------------------------------------------
     def group(self, space: DesignSpace) -> Group:
@@ -195,7 +198,7 @@ class _Trained(Agent):
 
     def init_belief(self, space: DesignSpace, seed: int, reward: str = "best_found") -> Belief:
         best_found = float(reward == "best_found" and "best_found" in self.family.reward_modes)
-        hyper = self._initial(self.params, self.group(space), best_found)
+        hyper = self._initial(self.group(space), best_found)
         belief = jax.device_get(self._belief_arrays(hyper, hyper.belief))
         mode = "best_found" if best_found else "cumulative"
         return {**belief, **self._empty_ood_memory(), "reward": np.array(mode)}
@@ -224,7 +227,7 @@ class _Trained(Agent):
         state = {k: v for k, v in belief.items() if k not in ("reward", *self.ood_keys)}
         outcome = self.outcome_in(space, y)
         action = self.action_vector(space, x)
-        new = jax.device_get(self._update(self.params, state, action, outcome))
+        new = jax.device_get(self._update(state, action, outcome))
         memory = self._ood_memory(belief, state, action, outcome)
         return {**new, **memory, "reward": belief["reward"]}
 
@@ -234,7 +237,7 @@ class _Trained(Agent):
     def _ood_memory(self, belief: Belief, state: dict, action, outcome) -> dict[str, np.ndarray]:
         """The last ``window`` predictive NLLs, the newest appended (``state``: the belief's
         arrays before the observation)."""
-        nll = jax.device_get(self._nll(self.params, state, action, outcome))
+        nll = jax.device_get(self._nll(state, action, outcome))
         recent = np.append(belief["nll"], np.float32(nll))[-self.ood["window"] :]
         return {"nll": recent.astype(np.float32)}
 
@@ -252,30 +255,25 @@ class _Trained(Agent):
         outcome = self.planning.sample_outcome(outcome_key, dist)
         return self.planning.absorb(params, hyper, action_vec, outcome)
 
-    def _fantasise_all_fn(self, params, hyper, actions, live, key):
-        """Every pending experiment fantasised in one compiled scan."""
-        return absorb_live(functools.partial(self._fantasise_fn, params), hyper, actions, live, key)
-
-    def _box_action(self, config: SMCConfig, params, key, hyper):
-        out = run_smc(params, key, hyper, model=self.planning.model, config=config)
+    # The searches read ``self.params`` inside the trace (``self`` is static): constants too.
+    def _box_action(self, config: SMCConfig, key, hyper):
+        out = run_smc(self.params, key, hyper, model=self.planning.model, config=config)
         return self.planning.action_vector(out.root_actions[jnp.argmax(out.root_probs)])
 
     @functools.partial(jax.jit, static_argnums=(0, 1))
-    def _plan_box(self, config: SMCConfig, params, key, hyper):
-        return self._box_action(config, params, key, hyper)
+    def _plan_box(self, config: SMCConfig, key, hyper):
+        return self._box_action(config, key, hyper)
 
     @functools.partial(jax.jit, static_argnums=(0, 1))
-    def _plan_boxes(self, config: SMCConfig, params, keys, hypers):
+    def _plan_boxes(self, config: SMCConfig, keys, hypers):
         """``_plan_box`` vmapped over campaigns: one compiled search for a merged batch."""
-        return jax.vmap(lambda key, hyper: self._box_action(config, params, key, hyper))(
-            keys, hypers
-        )
+        return jax.vmap(functools.partial(self._box_action, config))(keys, hypers)
 
     @functools.partial(jax.jit, static_argnums=(0, 1))
-    def _plan_pool(self, config: SMCConfig, params, key, hyper):
-        out = run_smc(params, key, hyper, model=self.pool_model, config=config)
-        weight = jnp.zeros(params[1].shape[0]).at[out.root_actions].add(out.root_probs)
-        return jnp.argmax(jnp.where(params[2], weight, -1.0))
+    def _plan_pool(self, config: SMCConfig, pool, free, key, hyper):
+        out = run_smc((self.params, pool, free), key, hyper, model=self.pool_model, config=config)
+        weight = jnp.zeros(pool.shape[0]).at[out.root_actions].add(out.root_probs)
+        return jnp.argmax(jnp.where(free, weight, -1.0))
 
     def propose(
         self,
@@ -304,7 +302,6 @@ class _Trained(Agent):
             hypers = padded_to_power_of_two([p.hyper for p in group])
             actions = self._plan_boxes(
                 config,
-                self.params,
                 jnp.stack(padded_to_power_of_two([p.first_choose_key for p in group])),
                 jax.tree.map(lambda *x: np.stack(x), *hypers),  # host arrays: one transfer
             )
@@ -320,7 +317,7 @@ class _Trained(Agent):
         pending = np.asarray(pending, np.float32).reshape(-1, space.frame_dim)
         if len(pending):
             actions, live = padded_rows(self.action_vector(space, pending))
-            hyper = self._fantasise_all(self.params, hyper, actions, live, fantasy_key)
+            hyper = self._fantasise_all(hyper, actions, live, fantasy_key)
         return _Plan(request, smc_config(budget), hyper, plan_key, choose_keys, fantasy_keys, first)
 
     def _finish(self, plan: _Plan) -> Proposal:
@@ -334,11 +331,10 @@ class _Trained(Agent):
         for slot in range(count):
             action = plan.first_action if slot == 0 else None
             if action is None:
-                action = self._plan_box(plan.config, self.params, plan.choose_keys[slot], hyper)
+                action = self._plan_box(plan.config, plan.choose_keys[slot], hyper)
             points.append(self.frame_point(space, np.asarray(action)))
             if slot + 1 < count:  # the last item's outcome conditions nothing
                 hyper = self._fantasise(
-                    self.params,
                     hyper,
                     jnp.asarray(self.action_vector(space, points[-1])),
                     plan.fantasy_keys[slot],
@@ -356,11 +352,11 @@ class _Trained(Agent):
         chosen = []
         for k in jax.random.split(key, count):
             choose_key, fantasy = jax.random.split(k)
-            index = int(self._plan_pool(config, (self.params, pool, free), choose_key, hyper))
+            index = int(self._plan_pool(config, pool, free, choose_key, hyper))
             chosen.append(index)
             free = free.copy()
             free[index] = False
-            hyper = self._fantasise(self.params, hyper, jnp.asarray(pool[index]), fantasy)
+            hyper = self._fantasise(hyper, jnp.asarray(pool[index]), fantasy)
         index = np.asarray(chosen)
         return Proposal(space.pool[index], index)
 
@@ -375,7 +371,7 @@ class _Trained(Agent):
         hyper = self._hyper(belief)
         query = np.asarray(query, np.float32).reshape(-1, space.frame_dim)
         actions = self.action_vector(space, query)
-        mean, std = self._moments(self.params, hyper, jnp.asarray(actions), jax.random.key(0))
+        mean, std = self._moments(hyper, jnp.asarray(actions), jax.random.key(0))
         group = self.group(space)
         mean = np.asarray(mean) * group.outcome_std + group.outcome_mean
         std = np.asarray(std) * group.outcome_std

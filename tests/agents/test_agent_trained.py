@@ -167,7 +167,6 @@ def test_pending_experiments_are_fantasised_in_one_scan_as_one_by_one(continuous
     expected = agent._hyper(belief)
     for i, x in enumerate(pending):
         expected = agent._fantasise(
-            agent.params,
             expected,
             agent.action_vector(space, x),
             jax.random.fold_in(fantasy_key, i),
