@@ -17,6 +17,9 @@ start with and without the persistent compilation cache, against a real ``basil 
   not earlier answers have come back. Latency counts from the scheduled arrival, so a
   request that waits for its campaign's previous one is charged the wait (no coordinated
   omission). Each rate runs ``--arrival-seconds``; both merging settings, same arrivals.
+- Ceiling: the same 32-client load with the ``random`` agent, whose proposals need next to
+  no planning: the throughput of the HTTP and database path alone. Its ratio to the agent's
+  throughput without merging bounds what merging (or any planner speed-up) can gain here.
 - Cold start: time from spawning ``basil serve`` (warm-up off) to the answer of the first
   proposal on an existing campaign, once with an empty compilation cache, once with the
   cache that first run filled.
@@ -50,6 +53,7 @@ BOX = {"parameters": [{"name": f"x{i}", "type": "continuous", "low": 0.0, "high"
 OBJECTIVE = {"name": "y", "goal": "maximize"}
 CONCURRENCY = (1, 8, 32)
 TARGETS = {"p99_ms_32": 150.0, "throughput_ratio_32": 2.0}
+CEILING_AGENT = "random"
 
 
 def _percentiles(seconds: list[float]) -> dict[str, float]:
@@ -195,6 +199,18 @@ def load_runs(root: Path, agent: str, repeats: int, rates: list[float], arrival_
     return rows, arrival_rows
 
 
+def ceiling_run(root: Path, repeats: int, console: Console) -> dict:
+    """The closed-loop load at the most clients with ``CEILING_AGENT`` (see the docstring)."""
+    with ServerProcess(root / "ceiling", env={"BASIL_WARM_UP": "false"}) as server:
+        with BasilClient(server.base_url, server.admin_key, timeout=120.0) as admin:
+            campaigns = [_seeded_campaign(admin, CEILING_AGENT, s)
+                         for s in range(max(CONCURRENCY))]
+        _load(server, campaigns, 3)
+        row = {"agent": CEILING_AGENT, **_load(server, campaigns, repeats)}
+    console.log(row)
+    return row
+
+
 def _first_proposal_s(data_dir: Path, cache_dir: Path, campaign: str | None, agent: str):
     env = {"BASIL_WARM_UP": "false", "BASIL_COMPILATION_CACHE_DIR": str(cache_dir)}
     server = ServerProcess(data_dir, env=env)
@@ -242,8 +258,11 @@ def main() -> None:
         root = Path(tmp)
         rows, arrival_rows = load_runs(root, args.agent, args.repeats, rates,
                                        args.arrival_seconds, console)
+        ceiling = ceiling_run(root, args.repeats, console)
         cold = cold_start(root, args.agent)
     ratios = summarise(rows)
+    alone_32 = next(r for r in rows if not r["merge"] and r["clients"] == max(CONCURRENCY))
+    ratios["ceiling_ratio_32"] = ceiling["per_s"] / alone_32["per_s"]
     merged_32 = next(r for r in rows if r["merge"] and r["clients"] == 32)
     checks = {
         "p99_ms_32": {"value": merged_32["p99_ms"], "target": TARGETS["p99_ms_32"],
@@ -254,7 +273,7 @@ def main() -> None:
                                 >= TARGETS["throughput_ratio_32"]},
     }
     result = {"agent": args.agent, "repeats": args.repeats, "load": rows,
-              "arrivals": arrival_rows, "ratios": ratios,
+              "arrivals": arrival_rows, "ceiling": ceiling, "ratios": ratios,
               "cold_start": cold, "targets": checks, "machine": platform.platform(),
               "cpus": os.cpu_count(), "load_average_before": load_before,
               "load_average_after": os.getloadavg()}
@@ -287,6 +306,10 @@ def main() -> None:
         ratio_table.add_row(str(c), f"{ratios[f'throughput_ratio_{c}']:.2f}",
                             f"{ratios[f'p99_ratio_{c}']:.2f}")
     console.print(ratio_table)
+    console.print(f"ceiling: {CEILING_AGENT} agent, {max(CONCURRENCY)} clients, "
+                  f"{ceiling['per_s']:.1f} proposals/s (server CPU {ceiling['server_cpu_ms']:.1f} "
+                  f"ms per proposal): {ratios['ceiling_ratio_32']:.2f} x {args.agent} without "
+                  "merging, the most merging can gain through this HTTP and database path")
     console.print(f"cold start to first proposal: {cold['without_cache_s']:.1f} s without cache, "
                   f"{cold['with_cache_s']:.1f} s with ({cold['cache_entries']} entries), "
                   f"ratio {cold['ratio_without_over_with']:.2f}")
