@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import secrets
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime
 from typing import Any
@@ -32,6 +32,7 @@ from agents.space import DesignSpace, DesignSpaceError, Objective
 from service import executor, metrics
 from service.db import Database, bump
 from service.errors import Problem
+from service.idempotency import Claim
 from service.models import (
     BeliefSnapshot,
     Campaign,
@@ -54,8 +55,6 @@ from service.schemas import (
 )
 from service.security import Principal, get_or_create_project
 
-# Called inside a write transaction with the response about to be returned (idempotency).
-Finish = Callable[[Session, int, dict[str, Any]], None]
 MEASURED = ("completed",)  # with "pending": pool candidates never proposed again
 _IN_CHUNK = 1_000
 
@@ -412,7 +411,7 @@ def replay(db: Database, campaign_id: str) -> ReplayReport:
 
 
 def create_campaign(
-    db: Database, principal: Principal, body: CampaignCreate, finish: Finish | None = None
+    db: Database, principal: Principal, body: CampaignCreate, claim: Claim | None = None
 ) -> dict[str, Any]:
     project = body.project or principal.project
     if not principal.is_admin and project != principal.project:
@@ -435,6 +434,8 @@ def create_campaign(
         )
     seed = body.seed if body.seed is not None else secrets.randbelow(2**31)
     with db.write() as session:
+        if claim:
+            claim.check(session)
         campaign = Campaign(
             project_id=get_or_create_project(session, project).id,
             name=body.name,
@@ -454,8 +455,8 @@ def create_campaign(
         setup = Setup(space, Objective(**campaign.objective), agent)
         save_belief(session, campaign.id, setup, initial_belief(setup, campaign), 0, 0)
         out = campaign_out(session, campaign)
-        if finish:
-            finish(session, 201, out)
+        if claim:
+            claim.take(session, 201, out)
     return out
 
 
@@ -587,11 +588,13 @@ def propose(
     proposed_by: str,
     project_id: str | None,
     job_id: str | None = None,
-    finish: Finish | None = None,
+    claim: Claim | None = None,
 ) -> dict[str, Any]:
     """Plan outside the lock, then write under it; if another writer bumped the version
     meanwhile, plan again under the lock (so no pending slot is handed out twice)."""
     with executor.arriving(), db.read() as session:
+        if claim:
+            claim.check(session)
         campaign = _find(session, campaign_id, project_id, lock=False)
         setup = setup_of(campaign)
         seen = campaign.version
@@ -610,8 +613,8 @@ def propose(
         out = {"experiments": [experiment_out(e) for e in rows], "version": bump(campaign)}
         if job is not None:
             job.status, job.result, job.finished_at = "succeeded", out, utcnow()
-        if finish:
-            finish(session, 201, out)
+        if claim:
+            claim.take(session, 201, out)
     return out
 
 
@@ -689,12 +692,14 @@ def observe(
     principal: Principal,
     campaign_id: str,
     items: list[ObservationItem],
-    finish: Finish | None = None,
+    claim: Claim | None = None,
 ) -> dict[str, Any]:
     """Results in any order; unsolicited ones become completed experiments. The log append
     and the new belief snapshot commit together."""
     with db.write() as session:
         campaign = writable(session, campaign_id, scope_of(principal))
+        if claim:
+            claim.check(session)
         setup = setup_of(campaign)
         checked = _check_observations(session, campaign, setup, items)
         current, step, seq = load_belief(session, campaign, setup)
@@ -749,8 +754,8 @@ def observe(
             )
         save_belief(session, campaign.id, setup, current, step, seq)
         out = {"observations": acks, "version": bump(campaign), "step": step}
-        if finish:
-            finish(session, 200, out)
+        if claim:
+            claim.take(session, 200, out)
     failed = sum(c.item.failed for c in checked)
     metrics.count_observations(len(checked) - failed, failed)  # counted once committed
     return out

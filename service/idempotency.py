@@ -3,9 +3,10 @@ in the same transaction, so a key is taken exactly when its request's work commi
 repeat with the same key and body gets that response back unchanged; a request that dies
 before committing leaves nothing behind, so its retry simply runs.
 
-Two copies of one request racing each other both run; the second to commit finds the key
-taken (the primary key refuses it), rolls its work back and answers with the first's
-response. The key costs no write transaction of its own."""
+The key is looked up inside the request's own first transaction (``Claim.check``), so it
+costs no transaction of its own either. Two copies of one request racing each other may
+both run; the second to commit finds the key taken (the primary key refuses it), rolls its
+work back and answers with the first's response."""
 
 from __future__ import annotations
 
@@ -16,7 +17,6 @@ from typing import Any
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from service.campaigns import Finish
 from service.db import Database
 from service.errors import Problem
 from service.models import IdempotencyRecord
@@ -33,33 +33,55 @@ class _KeyTaken(Exception):
     """A copy of this request committed first; this one's transaction must roll back."""
 
 
-def _stored(db: Database, scope: str, key: str, print_: str) -> tuple[int, Any] | None:
-    """(status, body) of the response stored under the key, None when it is free."""
-    with db.read() as session:
-        record = session.get(IdempotencyRecord, (scope, key))
-    if record is None:
-        return None
-    if record.fingerprint != print_:
+class _Answered(Exception):
+    """The key already has a response: the request must do nothing and return it."""
+
+    def __init__(self, record: IdempotencyRecord):
+        # Read out now: the transaction's rollback expires the record.
+        self.fingerprint = record.fingerprint
+        self.answer = record.response_status, record.response_body
+
+
+class Claim:
+    """One request's key, used inside the request's own transactions."""
+
+    def __init__(self, scope: str, key: str, print_: str):
+        self.scope, self.key, self.print_ = scope, key, print_
+
+    def check(self, session: Session) -> None:
+        """In the request's first transaction, before any work: a key already answered
+        ends the request there with that answer."""
+        record = session.get(IdempotencyRecord, (self.scope, self.key))
+        if record is not None:
+            raise _Answered(record)
+
+    def take(self, session: Session, status: int, body: Any) -> None:
+        """In the transaction of the request's writes, with the response it returns."""
+        session.flush()  # the request's own rows first: their errors are not the key's
+        session.add(
+            IdempotencyRecord(
+                scope=self.scope,
+                key=self.key,
+                fingerprint=self.print_,
+                response_status=status,
+                response_body=body,
+            )
+        )
+        try:
+            session.flush()
+        except IntegrityError:
+            raise _KeyTaken from None
+
+
+def _answer(answered: _Answered, print_: str) -> tuple[int, Any]:
+    if answered.fingerprint != print_:
         raise Problem(
             422,
             "idempotency-key-reused",
             "Idempotency-Key: this key was used with a different request",
             field="Idempotency-Key",
         )
-    return record.response_status, record.response_body
-
-
-def _take(session: Session, scope: str, key: str, print_: str, status: int, body: Any) -> None:
-    session.flush()  # the request's own rows first: their errors are not the key's
-    session.add(
-        IdempotencyRecord(
-            scope=scope, key=key, fingerprint=print_, response_status=status, response_body=body
-        )
-    )
-    try:
-        session.flush()
-    except IntegrityError:
-        raise _KeyTaken from None
+    return answered.answer
 
 
 def run(
@@ -67,11 +89,12 @@ def run(
     scope: str,
     key: str | None,
     print_: str,
-    action: Callable[[Finish | None], dict[str, Any]],
+    action: Callable[[Claim | None], dict[str, Any]],
     status: int,
 ) -> tuple[int, Any]:
     """Run ``action`` so that its work commits at most once per (scope, key); returns
-    (status, body) of the response every request with this key gets."""
+    (status, body) of the response every request with this key gets. ``action`` calls
+    ``check`` and ``take`` of the claim it is given (``None`` when there is no key)."""
     if key is None:
         return status, action(None)
     if not 1 <= len(key) <= 255:
@@ -81,31 +104,31 @@ def run(
             "Idempotency-Key: must be 1 to 255 characters",
             field="Idempotency-Key",
         )
-    stored = _stored(db, scope, key, print_)
-    if stored is not None:
-        return stored
-
-    def finish(session: Session, code: int, body: dict[str, Any]) -> None:
-        _take(session, scope, key, print_, code, body)
-
+    claim = Claim(scope, key, print_)
     try:
-        return status, action(finish)
+        return status, action(claim)
+    except _Answered as answered:
+        return _answer(answered, print_)
     except _KeyTaken:
         pass
     except Problem as problem:
-        if problem.status not in REMEMBERED or _remember(db, scope, key, print_, problem):
+        if problem.status not in REMEMBERED or _remember(db, claim, problem):
             raise
-    stored = _stored(db, scope, key, print_)
-    assert stored is not None, "a key is only taken by a committed response"
-    return stored
+    # A copy committed first, so its response is the key's.
+    try:
+        with db.read() as session:
+            claim.check(session)
+    except _Answered as answered:
+        return _answer(answered, print_)
+    raise AssertionError("a key is only taken by a committed response")
 
 
-def _remember(db: Database, scope: str, key: str, print_: str, problem: Problem) -> bool:
+def _remember(db: Database, claim: Claim, problem: Problem) -> bool:
     """Store a rejection as the key's response; False when a copy of the request committed
     first (its success may be what caused this rejection)."""
     try:
         with db.write() as session:
-            _take(session, scope, key, print_, problem.status, problem.body())
+            claim.take(session, problem.status, problem.body())
     except _KeyTaken:
         return False
     return True

@@ -21,6 +21,7 @@ from sqlalchemy.orm import Session
 from service import campaigns
 from service.db import Database
 from service.errors import Problem
+from service.idempotency import Claim
 from service.models import Campaign, Job, new_id, utcnow
 from service.schemas import JobOut, ProposalRequest
 from service.security import Principal
@@ -58,10 +59,12 @@ def enqueue_proposal(
     campaign_id: str,
     request: ProposalRequest,
     use_procrastinate: bool,
-    finish: campaigns.Finish | None = None,
+    claim: Claim | None = None,
 ) -> dict[str, Any]:
     with db.write() as session:
         campaigns.writable(session, campaign_id, campaigns.scope_of(principal))
+        if claim:
+            claim.check(session)
         job = Job(
             id=new_id(),
             campaign_id=campaign_id,
@@ -76,8 +79,8 @@ def enqueue_proposal(
         if use_procrastinate:
             _defer_procrastinate(session, job.id, campaign_id)
         out = job_out(job)
-        if finish:
-            finish(session, 202, out)
+        if claim:
+            claim.take(session, 202, out)
     return out
 
 

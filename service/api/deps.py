@@ -134,7 +134,7 @@ def idempotent(
     action: Callable[..., dict[str, Any]],
     status: int,
 ) -> JSONResponse:
-    """Run ``action(finish)`` under the caller's Idempotency-Key (if any)."""
+    """Run ``action(claim)`` under the caller's Idempotency-Key (if any)."""
     print_ = idempotency.fingerprint(request.method, request.url.path, body.model_dump_json())
     code, out = idempotency.run(runtime.db, principal.key_id, key, print_, action, status)
     media = PROBLEM_JSON if code >= 400 else "application/json"

@@ -97,7 +97,7 @@ def create_campaign(
         request,
         idempotency_key,
         body,
-        lambda finish: campaigns.create_campaign(runtime.db, principal, body, finish),
+        lambda claim: campaigns.create_campaign(runtime.db, principal, body, claim),
         201,
     )
 
@@ -145,14 +145,14 @@ def propose(
 ) -> JSONResponse:
     if body.run_async:
 
-        def action(finish):
+        def action(claim):
             out = jobs.enqueue_proposal(
                 runtime.db,
                 principal,
                 campaign_id,
                 body,
                 runtime.settings.uses_procrastinate,
-                finish,
+                claim,
             )
             if runtime.worker is not None:
                 runtime.worker.notify()
@@ -168,13 +168,13 @@ def propose(
         request,
         idempotency_key,
         body,
-        lambda finish: campaigns.propose(
+        lambda claim: campaigns.propose(
             runtime.db,
             campaign_id,
             body,
             proposed_by=principal.name,
             project_id=campaigns.scope_of(principal),
-            finish=finish,
+            claim=claim,
         ),
         201,
     )
@@ -200,8 +200,8 @@ def observe(
         request,
         idempotency_key,
         body,
-        lambda finish: campaigns.observe(
-            runtime.db, principal, campaign_id, body.observations, finish
+        lambda claim: campaigns.observe(
+            runtime.db, principal, campaign_id, body.observations, claim
         ),
         200,
     )

@@ -9,8 +9,8 @@ from sqlalchemy import func, select
 
 from service import campaigns, idempotency
 from service.models import BeliefSnapshot, Experiment, IdempotencyRecord, Observation
-from service.schemas import ObservationsRequest
-from service.security import ENV_ADMIN_ID, Principal
+from service.schemas import ProposalRequest
+from service.security import ENV_ADMIN_ID
 from tests.service.conftest import ADMIN, campaign_body, make_campaign, make_key, propose, space
 
 
@@ -97,35 +97,35 @@ def test_idempotency_key_replays_the_first_response_and_writes_once(client, db):
     assert _counts(db) == counts
 
 
-@pytest.mark.parametrize("solicited", [True, False], ids=["rejected-late", "rolled-back"])
-def test_idempotent_copies_racing_write_once_and_answer_alike(client, db, solicited):
-    """A copy of a request commits while the other is still working: the late one is either
-    rejected by the first's write (its experiment is completed now) or finds the key taken
-    as it commits; either way it writes nothing and answers as the first did."""
-    campaign = make_campaign(client)
-    [experiment] = propose(client, campaign["id"], 1)
-    item = (
-        {"experiment_id": experiment["id"], "value": 0.5}
-        if solicited
-        else {"parameters": {"temperature": 300.0, "cycles": 2, "solvent": "water"}, "value": 0.5}
-    )
-    path = f"/v1/campaigns/{campaign['id']}/observations"
-    request = ObservationsRequest.model_validate({"observations": [item]})
+@pytest.mark.parametrize("pool", [None, 1], ids=["rolled-back", "rejected-late"])
+def test_idempotent_copies_racing_write_once_and_answer_alike(client, db, monkeypatch, pool):
+    """A copy of a proposal commits while the other is planning, between its read and its
+    write: the late one either finds the key taken as it commits (a box) or is rejected by
+    the first's write (the pool's one candidate is pending now); either way it writes
+    nothing and answers as the first did."""
+    campaign = make_campaign(client, design_space=space(pool))
+    path = f"/v1/campaigns/{campaign['id']}/proposals"
+    request = ProposalRequest.model_validate({"count": 1})
     print_ = idempotency.fingerprint("POST", path, request.model_dump_json())
-    admin = Principal(ENV_ADMIN_ID, "admin", "", "", frozenset({"admin"}))
-    before, first = _counts(db), []
+    before, first, plan = _counts(db), [], campaigns._plan
 
-    def overtaken(finish):
-        headers = ADMIN | {"Idempotency-Key": "racing"}
-        copy = client.post(path, headers=headers, json=request.model_dump())
-        assert copy.status_code == 200, copy.text
-        first.append(copy.json())
-        return campaigns.observe(db, admin, campaign["id"], request.observations, finish)
+    def overtaken_plan(*args):
+        if not first:  # the late request's first plan: the copy runs and commits now
+            first.append(None)  # the copy's own plans go straight through
+            headers = ADMIN | {"Idempotency-Key": "racing"}
+            copy = client.post(path, headers=headers, json=request.model_dump())
+            assert copy.status_code == 201, copy.text
+            first[0] = copy.json()
+        return plan(*args)
 
-    status, body = idempotency.run(db, ENV_ADMIN_ID, "racing", print_, overtaken, 200)
-    assert (status, body) == (200, first[0])
-    added = (0, 1) if solicited else (1, 1)
-    assert _counts(db) == (before[0] + added[0], before[1] + added[1])
+    monkeypatch.setattr(campaigns, "_plan", overtaken_plan)
+    def late(claim):
+        return campaigns.propose(db, campaign["id"], request, proposed_by="admin",
+                                 project_id=None, claim=claim)
+
+    status, body = idempotency.run(db, ENV_ADMIN_ID, "racing", print_, late, 201)
+    assert (status, body) == (201, first[0])
+    assert _counts(db) == (before[0] + 1, before[1])
     with db.read() as session:
         assert session.get(IdempotencyRecord, (ENV_ADMIN_ID, "racing")).response_body == first[0]
 
