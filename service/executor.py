@@ -124,6 +124,7 @@ class PlannerThread:
         self.served: collections.deque[int] = collections.deque(maxlen=64)
         self._queue: collections.deque[_Work] = collections.deque()
         self._arriving = 0  # proposals announced (``arriving``) and not yet queued
+        self._gathering = False  # the planner thread waits for a batch to fill
         self.submitted = 0  # calls queued so far, for tests and diagnostics
         self._warm_ups: collections.deque[_Work] = collections.deque()
         self._lock = threading.Condition()
@@ -152,7 +153,10 @@ class PlannerThread:
         finally:
             with self._lock:
                 self._arriving -= 1
-                self._lock.notify_all()
+                # Only a gathering batch cares; waking the idle planner thread on every
+                # request cost a GIL hand-over each (13% of a server's busy samples).
+                if self._gathering:
+                    self._lock.notify_all()
 
     def _submit(self, work: _Work) -> Any:
         if threading.current_thread() is self._thread:  # a call from inside a call
@@ -201,7 +205,9 @@ class PlannerThread:
             remaining = deadline - time.monotonic()
             if len(batch) == self.max_batch or remaining <= 0 or not self._arriving:
                 return batch
+            self._gathering = True
             self._lock.wait(remaining)
+            self._gathering = False
 
     def _serve(self, batch: list[_Work]) -> None:
         if batch[0].fn is not None:
