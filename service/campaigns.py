@@ -12,10 +12,10 @@ import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
-from sqlalchemy import Select, func, select, tuple_
+from sqlalchemy import Select, func, select, tuple_, update
 from sqlalchemy.orm import Session, undefer
 
 from agents.base import (
@@ -30,7 +30,7 @@ from agents.base import (
 from agents.registry import agent_ids, get_agent
 from agents.space import DesignSpace, DesignSpaceError, Objective
 from service import executor, metrics
-from service.db import Database, bump
+from service.db import Database, bump, bump_where
 from service.errors import Problem
 from service.idempotency import Claim
 from service.models import (
@@ -548,13 +548,13 @@ def _next_number(session: Session, campaign_id: str) -> int:
 
 def _write_proposal(
     session: Session,
-    campaign: Campaign,
+    campaign_id: str,
     setup: Setup,
     proposal: Proposal,
     proposed_by: str,
     job_id: str | None,
 ) -> list[Experiment]:
-    number = _next_number(session, campaign.id)
+    number = _next_number(session, campaign_id)
     space = setup.space
     rows = []
     for i, point in enumerate(proposal.points):
@@ -562,7 +562,7 @@ def _write_proposal(
         parameters = dict(space.candidates[index]) if index is not None else space.decode(point)
         rows.append(
             Experiment(
-                campaign_id=campaign.id,
+                campaign_id=campaign_id,
                 number=number + i,
                 parameters=parameters,
                 candidate_index=index,
@@ -601,16 +601,18 @@ def propose(
         inputs = _planning_inputs(session, campaign, setup)
     proposal = _plan(campaign, setup, inputs, request)
     with db.write() as session:
-        campaign = writable(session, campaign_id, project_id)
-        if campaign.version != seen:
+        version = bump_where(session, campaign_id, Campaign.version == seen)
+        if version is None:  # another writer came first (or archived it): plan again
+            campaign = writable(session, campaign_id, project_id)
             proposal = _plan(campaign, setup, _planning_inputs(session, campaign, setup), request)
+            version = bump(campaign)
         job = None
         if job_id is not None:
             job = session.get(Job, job_id, with_for_update=True)
             if job is None or job.status != "running":
                 raise JobGone(job_id)
-        rows = _write_proposal(session, campaign, setup, proposal, proposed_by, job_id)
-        out = {"experiments": [experiment_out(e) for e in rows], "version": bump(campaign)}
+        rows = _write_proposal(session, campaign_id, setup, proposal, proposed_by, job_id)
+        out = {"experiments": [experiment_out(e) for e in rows], "version": version}
         if job is not None:
             job.status, job.result, job.finished_at = "succeeded", out, utcnow()
         if claim:
@@ -764,24 +766,43 @@ def observe(
 def cancel_experiment(
     db: Database, principal: Principal, campaign_id: str, experiment_id: str
 ) -> dict[str, Any]:
+    """Two statements when it succeeds: the campaign's bump (its lock) and the cancel."""
+    project_id = scope_of(principal)
+    in_project = () if project_id is None else (Campaign.project_id == project_id,)
     with db.write() as session:
-        campaign = writable(session, campaign_id, scope_of(principal))
-        experiment = session.scalars(
-            select(Experiment).where(
-                Experiment.id == experiment_id, Experiment.campaign_id == campaign.id
-            )
-        ).one_or_none()
-        if experiment is None:
-            raise Problem(404, "experiment-not-found", f"no experiment {experiment_id!r}")
-        if experiment.status != "pending":
-            raise Problem(
-                409,
-                "not-pending",
-                f"experiment {experiment_id} is "
-                f"{experiment.status}; only pending experiments can be cancelled",
-                experiment=experiment_out(experiment),
-            )
-        experiment.status = "cancelled"
-        experiment.completed_at = utcnow()
-        bump(campaign)
-        return experiment_out(experiment)
+        cancelled = bump_where(session, campaign_id, *in_project) is not None and (
+            session.scalars(
+                update(Experiment)
+                .where(
+                    Experiment.id == experiment_id,
+                    Experiment.campaign_id == campaign_id,
+                    Experiment.status == "pending",
+                )
+                .values(status="cancelled", completed_at=utcnow())
+                .returning(Experiment)
+            ).one_or_none()
+        )
+        if not cancelled:
+            _refuse_cancel(session, campaign_id, project_id, experiment_id)
+        return experiment_out(cancelled)
+
+
+def _refuse_cancel(
+    session: Session, campaign_id: str, project_id: str | None, experiment_id: str
+) -> NoReturn:
+    """Why a cancel changed nothing; raising rolls back the campaign's bump."""
+    campaign = writable(session, campaign_id, project_id)
+    experiment = session.scalars(
+        select(Experiment).where(
+            Experiment.id == experiment_id, Experiment.campaign_id == campaign.id
+        )
+    ).one_or_none()
+    if experiment is None:
+        raise Problem(404, "experiment-not-found", f"no experiment {experiment_id!r}")
+    raise Problem(
+        409,
+        "not-pending",
+        f"experiment {experiment_id} is "
+        f"{experiment.status}; only pending experiments can be cancelled",
+        experiment=experiment_out(experiment),
+    )

@@ -10,7 +10,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from sqlalchemy import Engine, create_engine, event, select, text
+from sqlalchemy import ColumnElement, Engine, create_engine, event, text, update
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -87,18 +87,22 @@ class Database:
         self.engine.dispose()
 
 
-def lock_campaign(session: Session, campaign_id: str) -> Campaign | None:
-    """The campaign row, locked for this transaction (a no-op clause on SQLite, where the
-    transaction already holds the write lock)."""
-    return session.scalars(
-        select(Campaign).where(Campaign.id == campaign_id).with_for_update()
-    ).one_or_none()
-
-
 def bump(campaign: Campaign) -> int:
     campaign.version += 1
     campaign.updated_at = utcnow()
     return campaign.version
+
+
+def bump_where(session: Session, campaign_id: str, *conditions: ColumnElement[bool]) -> int | None:
+    """Lock, check and bump an unarchived campaign in one statement: its new version, or
+    None when no row meets ``conditions`` (the caller then looks at the row to say why)."""
+    return session.scalar(
+        update(Campaign)
+        .where(Campaign.id == campaign_id, Campaign.archived.is_(False), *conditions)
+        .values(version=Campaign.version + 1, updated_at=utcnow())
+        .returning(Campaign.version)
+        .execution_options(synchronize_session=False)
+    )
 
 
 def include_object(obj, name, type_, reflected, compare_to) -> bool:

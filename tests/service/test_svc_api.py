@@ -346,6 +346,31 @@ def test_cancel_and_archive(client):
     assert client.get("/v1/campaigns", headers=ADMIN).json()["campaigns"] == []
 
 
+def test_refused_cancels_name_the_reason_and_change_nothing(client):
+    campaign, other = make_campaign(client), make_campaign(client)
+    [pending, done] = propose(client, campaign["id"], 2)
+    [elsewhere] = propose(client, other["id"], 1)
+    base = f"/v1/campaigns/{campaign['id']}"
+    observed = {"observations": [{"experiment_id": done["id"], "value": 1.0}]}
+    assert client.post(f"{base}/observations", headers=ADMIN, json=observed).status_code == 200
+    outsider = make_key(client, "another-lab", ["read", "propose", "observe"])
+
+    def refusal(experiment_id: str, headers=ADMIN) -> tuple[int, str]:
+        version = client.get(base, headers=ADMIN).json()["version"]
+        response = client.post(f"{base}/experiments/{experiment_id}/cancel", headers=headers)
+        assert client.get(base, headers=ADMIN).json()["version"] == version  # rolled back
+        return response.status_code, response.json()["type"].rsplit(":", 1)[-1]
+
+    assert refusal("no-such-experiment") == (404, "experiment-not-found")
+    assert refusal(elsewhere["id"]) == (404, "experiment-not-found")
+    assert refusal(done["id"]) == (409, "not-pending")
+    assert refusal(pending["id"], outsider) == (404, "campaign-not-found")
+    assert client.delete(base, headers=ADMIN).status_code == 200
+    assert refusal(pending["id"]) == (409, "campaign-archived")
+    listed = client.get(f"{base}/experiments", headers=ADMIN, params={"status": "pending"})
+    assert [e["id"] for e in listed.json()["experiments"]] == [pending["id"]]
+
+
 def test_campaign_validation_names_the_field(client):
     bad_space = campaign_body(
         design_space={"parameters": [{"name": "x", "type": "continuous", "low": 1.0, "high": 0.0}]}
