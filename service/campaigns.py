@@ -15,7 +15,7 @@ from datetime import datetime
 from typing import Any, NoReturn
 
 import numpy as np
-from sqlalchemy import Select, func, select, tuple_, update
+from sqlalchemy import Row, Select, Update, bindparam, func, select, tuple_, update
 from sqlalchemy.orm import Session, undefer
 
 from agents.base import (
@@ -137,7 +137,7 @@ def writable(session: Session, campaign_id: str, project_id: str | None) -> Camp
     return campaign
 
 
-def experiment_out(e: Experiment) -> dict[str, Any]:
+def experiment_out(e: Experiment | Row) -> dict[str, Any]:
     return ExperimentOut.model_validate(e, from_attributes=True).model_dump(mode="json")
 
 
@@ -601,7 +601,7 @@ def propose(
         inputs = _planning_inputs(session, campaign, setup)
     proposal = _plan(campaign, setup, inputs, request)
     with db.write() as session:
-        version = bump_where(session, campaign_id, Campaign.version == seen)
+        version = bump_where(session, campaign_id, version=seen)
         if version is None:  # another writer came first (or archived it): plan again
             campaign = writable(session, campaign_id, project_id)
             proposal = _plan(campaign, setup, _planning_inputs(session, campaign, setup), request)
@@ -763,24 +763,36 @@ def observe(
     return out
 
 
+def _cancel_statement() -> Update:
+    experiments = Experiment.__table__.c
+    return (
+        update(Experiment.__table__)
+        .where(
+            experiments.id == bindparam("experiment"),
+            experiments.campaign_id == bindparam("campaign"),
+            experiments.status == "pending",
+        )
+        .values(
+            status="cancelled",
+            completed_at=bindparam("cancelled_at", type_=experiments.completed_at.type),
+        )
+        .returning(*experiments)
+    )
+
+
+_CANCEL = _cancel_statement()  # built once, like db.bump_where's statements
+
+
 def cancel_experiment(
     db: Database, principal: Principal, campaign_id: str, experiment_id: str
 ) -> dict[str, Any]:
     """Two statements when it succeeds: the campaign's bump (its lock) and the cancel."""
     project_id = scope_of(principal)
-    in_project = () if project_id is None else (Campaign.project_id == project_id,)
     with db.write() as session:
-        cancelled = bump_where(session, campaign_id, *in_project) is not None and (
-            session.scalars(
-                update(Experiment)
-                .where(
-                    Experiment.id == experiment_id,
-                    Experiment.campaign_id == campaign_id,
-                    Experiment.status == "pending",
-                )
-                .values(status="cancelled", completed_at=utcnow())
-                .returning(Experiment)
-            ).one_or_none()
+        bumped = bump_where(session, campaign_id, project_id=project_id) is not None
+        where = {"experiment": experiment_id, "campaign": campaign_id}
+        cancelled = bumped and (
+            session.execute(_CANCEL, {**where, "cancelled_at": utcnow()}).one_or_none()
         )
         if not cancelled:
             _refuse_cancel(session, campaign_id, project_id, experiment_id)

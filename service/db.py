@@ -5,12 +5,13 @@ PostgreSQL) and bumps its version."""
 from __future__ import annotations
 
 import contextlib
+import functools
 import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from sqlalchemy import ColumnElement, Engine, create_engine, event, text, update
+from sqlalchemy import Engine, Update, bindparam, create_engine, event, text, update
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -93,16 +94,36 @@ def bump(campaign: Campaign) -> int:
     return campaign.version
 
 
-def bump_where(session: Session, campaign_id: str, *conditions: ColumnElement[bool]) -> int | None:
-    """Lock, check and bump an unarchived campaign in one statement: its new version, or
-    None when no row meets ``conditions`` (the caller then looks at the row to say why)."""
-    return session.scalar(
-        update(Campaign)
-        .where(Campaign.id == campaign_id, Campaign.archived.is_(False), *conditions)
-        .values(version=Campaign.version + 1, updated_at=utcnow())
-        .returning(Campaign.version)
-        .execution_options(synchronize_session=False)
+@functools.cache
+def _bump_statement(by_version: bool, by_project: bool) -> Update:
+    """Built once per shape: constructing the expression cost more than running it."""
+    campaigns = Campaign.__table__.c
+    conditions = [campaigns.id == bindparam("campaign"), campaigns.archived.is_(False)]
+    if by_version:
+        conditions.append(campaigns.version == bindparam("seen_version"))
+    if by_project:
+        conditions.append(campaigns.project_id == bindparam("project"))
+    return (
+        update(Campaign.__table__)
+        .where(*conditions)
+        .values(
+            version=campaigns.version + 1,
+            updated_at=bindparam("bumped_at", type_=campaigns.updated_at.type),
+        )
+        .returning(campaigns.version)
     )
+
+
+def bump_where(
+    session: Session, campaign_id: str, *, version: int | None = None,
+    project_id: str | None = None,
+) -> int | None:
+    """Lock, check and bump an unarchived campaign in one statement: its new version, or
+    None when no row has this ``version`` (if given) in this project (if given); the
+    caller then looks at the row to say why."""
+    statement = _bump_statement(version is not None, project_id is not None)
+    parameters = {"campaign": campaign_id, "seen_version": version, "project": project_id}
+    return session.scalar(statement, {"bumped_at": utcnow(), **parameters})
 
 
 def include_object(obj, name, type_, reflected, compare_to) -> bool:
