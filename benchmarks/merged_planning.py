@@ -2,11 +2,12 @@
 time against one ``propose_many`` call, in process (no HTTP, no database), same requests.
 
     python -m benchmarks.merged_planning [--agents gp-ei,varibased] [--campaigns 32]
-        [--repeats 5] [--json PATH]
+        [--repeats 5] [--particles N] [--json PATH]
 
 Every campaign is a 2-D box with ``--observations`` results of a smooth function; both
 paths are compiled before timing. Medians over ``--repeats``; the ratio (lone / merged)
 is what the service's executor can gain at most from merging at that concurrency.
+``--particles`` sets the planning budget of every request (default: each agent's own).
 """
 
 from __future__ import annotations
@@ -29,7 +30,9 @@ from agents.base import PlanningBudget, ProposalRequest
 from agents.space import DesignSpace
 
 
-def requests_for(agent, campaigns: int, observations: int) -> list[ProposalRequest]:
+def requests_for(
+    agent, campaigns: int, observations: int, budget: PlanningBudget
+) -> list[ProposalRequest]:
     space = DesignSpace.build(
         [{"name": f"x{i}", "type": "continuous", "low": 0.0, "high": 1.0} for i in range(2)]
     )
@@ -41,7 +44,7 @@ def requests_for(agent, campaigns: int, observations: int) -> list[ProposalReque
             belief = agent.update(space, belief, x, float(-np.sum((x - 0.3) ** 2)))
         pending = np.zeros((0, 2))
         requests.append(
-            ProposalRequest(space, belief, pending, 1, PlanningBudget(), jax.random.key(c))
+            ProposalRequest(space, belief, pending, 1, budget, jax.random.key(c))
         )
     return requests
 
@@ -52,9 +55,11 @@ def _seconds(fn) -> float:
     return time.perf_counter() - start
 
 
-def measure(agent_id: str, campaigns: int, observations: int, repeats: int) -> dict:
+def measure(
+    agent_id: str, campaigns: int, observations: int, repeats: int, particles: int | None = None
+) -> dict:
     agent = registry.get_agent(agent_id)
-    requests = requests_for(agent, campaigns, observations)
+    requests = requests_for(agent, campaigns, observations, PlanningBudget(particles=particles))
     lone = lambda: [agent.propose(*r) for r in requests]
     merged = lambda: agent.propose_many(requests)
     lone(), merged()  # compile both paths
@@ -64,6 +69,7 @@ def measure(agent_id: str, campaigns: int, observations: int, repeats: int) -> d
         "agent": agent_id,
         "campaigns": campaigns,
         "observations": observations,
+        "particles": particles,
         "repeats": repeats,
         "lone_ms": 1e3 * statistics.median(lone_s),
         "merged_ms": 1e3 * statistics.median(merged_s),
@@ -76,15 +82,17 @@ def main(
     campaigns: Annotated[int, typer.Option(help="concurrent campaigns")] = 32,
     observations: Annotated[int, typer.Option(help="results per campaign")] = 10,
     repeats: Annotated[int, typer.Option(help="timed repeats (median)")] = 5,
+    particles: Annotated[int | None, typer.Option(help="planning budget")] = None,
     json_path: Annotated[Path | None, typer.Option("--json")] = None,
 ) -> None:
     """Lone proposals against one merged call, per agent; table and JSON."""
     console = Console()
     rows = []
     for agent_id in agents.split(","):
-        rows.append(measure(agent_id, campaigns, observations, repeats))
+        rows.append(measure(agent_id, campaigns, observations, repeats, particles))
         console.log(rows[-1])
-    table = Table(title=f"{campaigns} proposals, in process, median of {repeats}")
+    budget = f", {particles} particles" if particles else ""
+    table = Table(title=f"{campaigns} proposals{budget}, in process, median of {repeats}")
     for column in ("agent", "one by one ms", "merged ms", "ratio"):
         table.add_column(column, justify="right")
     for r in rows:

@@ -1,7 +1,7 @@
 """Proposal latency and throughput under concurrent load, with and without merging, and cold
 start with and without the persistent compilation cache, against a real ``basil serve``.
 
-    python benchmarks/service_load.py --json PATH [--repeats N] [--agent gp-ei]
+    python benchmarks/service_load.py --json PATH [--repeats N] [--agent gp-ei] [--particles N]
 
 - Load: 1, 8 and 32 concurrent clients, each on its own campaign (a 2-D box holding ten
   observations), each sending single proposals back to back and cancelling each proposed
@@ -23,6 +23,8 @@ start with and without the persistent compilation cache, against a real ``basil 
 - Cold start: time from spawning ``basil serve`` (warm-up off) to the answer of the first
   proposal on an existing campaign, once with an empty compilation cache, once with the
   cache that first run filled.
+``--particles`` gives every campaign that planning budget instead of the agent's own, so
+that planning, the part merging can share, dominates a proposal's cost.
 Clients and server share this machine's cores; SQLite.
 """
 
@@ -61,9 +63,12 @@ def _percentiles(seconds: list[float]) -> dict[str, float]:
     return {"p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99))}
 
 
-def _seeded_campaign(client: BasilClient, agent: str, seed: int) -> str:
+def _seeded_campaign(client: BasilClient, agent: str, seed: int,
+                     particles: int | None = None) -> str:
+    planner = None if particles is None else {"particles": particles}
     cid = client.create_campaign(name=f"load {seed}", agent=agent, design_space=BOX,
-                                 objective=OBJECTIVE, budget=100_000, seed=seed)["id"]
+                                 objective=OBJECTIVE, budget=100_000, seed=seed,
+                                 planner=planner)["id"]
     rng = np.random.default_rng(seed)
     results = []
     for e in client.propose(cid, 10)["experiments"]:
@@ -176,7 +181,7 @@ def _arrivals(server: ServerProcess, campaigns: list[str], rate: float, seconds:
 
 
 def load_runs(root: Path, agent: str, repeats: int, rates: list[float], arrival_seconds: float,
-              console: Console) -> tuple[list[dict], list[dict]]:
+              console: Console, particles: int | None = None) -> tuple[list[dict], list[dict]]:
     data_dir = root / "load"
     rows, arrival_rows = [], []
     for merge in (False, True):
@@ -185,7 +190,7 @@ def load_runs(root: Path, agent: str, repeats: int, rates: list[float], arrival_
             console.log(f"merge={merge}: warm-up took {server.wait_for_warm_up():.1f} s more")
             with BasilClient(server.base_url, server.admin_key, timeout=120.0) as admin:
                 existing = [c["id"] for c in admin.iter_campaigns()]
-                campaigns = existing or [_seeded_campaign(admin, agent, s)
+                campaigns = existing or [_seeded_campaign(admin, agent, s, particles)
                                          for s in range(max(CONCURRENCY))]
             for clients in CONCURRENCY:
                 _load(server, campaigns[:clients], 3)  # warm-up: compiles this batch size
@@ -250,6 +255,9 @@ def main() -> None:
     parser.add_argument("--rates", default="8,16,32",
                         help="open-loop total arrival rates, proposals/s ('' for none)")
     parser.add_argument("--arrival-seconds", type=float, default=20.0)
+    parser.add_argument("--particles", type=int, default=None,
+                        help="the campaigns' planning budget (default: the agent's own); a "
+                        "larger one makes planning, the part merging shares, dominate")
     args = parser.parse_args()
     rates = [float(r) for r in args.rates.split(",") if r]
     console = Console()
@@ -257,7 +265,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="basil-load-") as tmp:
         root = Path(tmp)
         rows, arrival_rows = load_runs(root, args.agent, args.repeats, rates,
-                                       args.arrival_seconds, console)
+                                       args.arrival_seconds, console, args.particles)
         ceiling = ceiling_run(root, args.repeats, console)
         cold = cold_start(root, args.agent)
     ratios = summarise(rows)
@@ -272,7 +280,8 @@ def main() -> None:
                                 "met": ratios["throughput_ratio_32"]
                                 >= TARGETS["throughput_ratio_32"]},
     }
-    result = {"agent": args.agent, "repeats": args.repeats, "load": rows,
+    result = {"agent": args.agent, "particles": args.particles, "repeats": args.repeats,
+              "load": rows,
               "arrivals": arrival_rows, "ceiling": ceiling, "ratios": ratios,
               "cold_start": cold, "targets": checks, "machine": platform.platform(),
               "cpus": os.cpu_count(), "load_average_before": load_before,
@@ -280,7 +289,9 @@ def main() -> None:
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(result, indent=2))
 
-    table = Table(title=f"proposal load, {args.agent}, single proposals, own campaign each")
+    budget = f", {args.particles} particles" if args.particles else ""
+    table = Table(title=f"proposal load, {args.agent}{budget}, single proposals, own campaign "
+                  "each")
     for column in ("merge", "clients", "p50 ms", "p99 ms", "proposals/s", "mean batch",
                    "server CPU ms", "planner ms", "planner busy"):
         table.add_column(column, justify="right")
