@@ -43,9 +43,7 @@ def requests_for(
         for x in rng.uniform(size=(observations, 2)):
             belief = agent.update(space, belief, x, float(-np.sum((x - 0.3) ** 2)))
         pending = np.zeros((0, 2))
-        requests.append(
-            ProposalRequest(space, belief, pending, 1, budget, jax.random.key(c))
-        )
+        requests.append(ProposalRequest(space, belief, pending, 1, budget, jax.random.key(c)))
     return requests
 
 

@@ -115,7 +115,10 @@ def _bump_statement(by_version: bool, by_project: bool) -> Update:
 
 
 def bump_where(
-    session: Session, campaign_id: str, *, version: int | None = None,
+    session: Session,
+    campaign_id: str,
+    *,
+    version: int | None = None,
     project_id: str | None = None,
 ) -> int | None:
     """Lock, check and bump an unarchived campaign in one statement: its new version, or

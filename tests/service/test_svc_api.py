@@ -119,9 +119,11 @@ def test_idempotent_copies_racing_write_once_and_answer_alike(client, db, monkey
         return plan(*args)
 
     monkeypatch.setattr(campaigns, "_plan", overtaken_plan)
+
     def late(claim):
-        return campaigns.propose(db, campaign["id"], request, proposed_by="admin",
-                                 project_id=None, claim=claim)
+        return campaigns.propose(
+            db, campaign["id"], request, proposed_by="admin", project_id=None, claim=claim
+        )
 
     status, body = idempotency.run(db, ENV_ADMIN_ID, "racing", print_, late, 201)
     assert (status, body) == (201, first[0])
