@@ -2,11 +2,12 @@
 exact-belief explorer, random moves and the known-goal oracle, on fresh task seeds.
 
 Metrics per agent (99% BCa intervals over tasks): first-episode success (the goal reached
-within episode 1's time limit) and the return over episodes 2-6 against the oracle's
-shortest path on the same tasks. Also the source's Fig. 2.2 on its own grid: entropy and
-consecutive KL of the post-hoc Laplace belief of the trained agent, per step, both variants.
-The 5 x 5 prior has only 25 x 24 = 600 (start, goal) pairs, so training has seen every
-task: "held out" here means fresh seeds, as in the source.
+within episode 1's time limit), beside the most any policy can reach (10 steps land on at
+most 10 of the 24 tiles the goal may be on: 0.417), and the return over episodes 2-6
+against the oracle's shortest path on the same tasks. Also the source's Fig. 2.2 on its own
+grid: entropy and consecutive KL of the post-hoc Laplace belief of the trained agent, per
+step, both variants. The 5 x 5 prior has only 25 x 24 = 600 (start, goal) pairs, so
+training has seen every task: "held out" here means fresh seeds, as in the source.
 
     python -m benchmarks.gridworld [--tasks 128] [--json PATH] [--plot PATH]
 """
@@ -70,6 +71,7 @@ def gridworld_cell(tasks: int = 128, checkpoint: Path = CHECKPOINT) -> list[dict
                 "tasks": tasks,
                 "seed": SEED,
                 "first_episode_success": mean_summary(result["first_episode_success"]),
+                "first_episode_success_bound": env.first_episode_success_bound,
                 "later_return": later,
                 "oracle_later_return": oracle_later,
                 "later_fraction_of_oracle": {k: v / oracle_later for k, v in later.items()},
@@ -133,6 +135,7 @@ def targets(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     ours = next(r for r in rows if r["agent"] == "rl2-gridworld")
     success = ours["first_episode_success"]["mean"]
     fraction = ours["later_fraction_of_oracle"]["mean"]
+    bound = ours["first_episode_success_bound"]
     return [
         {
             "cell": "gridworld 5x5",
@@ -141,6 +144,9 @@ def targets(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             "value": success,
             "reference": TARGET_SUCCESS,
             "met": success >= TARGET_SUCCESS,
+            # above what any policy reaches on this prior: the target cannot be met here
+            "bound_any_policy": bound,
+            "fraction_of_bound": success / bound,
         },
         {
             "cell": "gridworld 5x5",
@@ -174,8 +180,9 @@ def plot_episode_returns(rows: list[dict[str, Any]], path: Path) -> Path:
 
 
 def results_table(rows: list[dict[str, Any]]) -> Table:
-    table = Table("agent", "success ep. 1", "return ep. 2-6", "x oracle",
-                  title=f"gridworld, {rows[0]['tasks']} tasks, 99% BCa")  # fmt: skip
+    bound = rows[0]["first_episode_success_bound"]
+    table = Table("agent", f"success ep. 1 (any policy <= {bound:.3f})", "return ep. 2-6",
+                  "x oracle", title=f"gridworld, {rows[0]['tasks']} tasks, 99% BCa")  # fmt: skip
     for row in rows:
         s, later, frac = (row["first_episode_success"], row["later_return"],
                           row["later_fraction_of_oracle"])  # fmt: skip

@@ -68,6 +68,13 @@ class GridWorld:
     def observation_size(self) -> int:
         return 2 * self.size if self.observation == "onehot" else self.size * self.size
 
+    @property
+    def first_episode_success_bound(self) -> float:
+        """The most often any policy can find the goal in episode 1: each step lands on at
+        most one tile not seen yet, and the goal is uniform over the other tiles."""
+        other_tiles = self.size * self.size - 1
+        return min(self.time_limit, other_tiles) / other_tiles
+
     def oracle_return(self, task: GridTask) -> jax.Array:
         """Task return of an agent that knows the goal: the shortest path every episode."""
         steps = shortest_path(task)

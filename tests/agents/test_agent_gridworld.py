@@ -47,11 +47,12 @@ def test_explorer_is_near_the_time_limit_bound_and_far_above_random():
     """10 moves reach at most 10 of the 24 possible goal tiles: success <= 10/24 per task."""
     config = grid.GridConfig()
     env = config.env()
+    assert env.first_episode_success_bound == 10 / 24
     tasks = grid.held_out_tasks(config, 256, seed=5)
     smart = grid.evaluate_policy(env, explorer, explorer_carry(5), tasks, jax.random.key(1))
     blind = grid.evaluate_policy(env, random_moves, (), tasks, jax.random.key(1))
     success = smart["first_episode_success"].mean()
-    assert 0.3 < success < 10 / 24 + 3 * np.sqrt(0.25 / 256)
+    assert 0.3 < success < env.first_episode_success_bound + 3 * np.sqrt(0.25 / 256)
     assert smart["later_return"].mean() > 0.85 * smart["oracle_later_return"].mean()
     assert blind["later_return"].mean() < 0.5 * smart["later_return"].mean()
 
