@@ -15,7 +15,7 @@ from datetime import datetime
 from typing import Any, NoReturn
 
 import numpy as np
-from sqlalchemy import Row, Select, Update, bindparam, func, select, tuple_, update
+from sqlalchemy import Row, Select, Update, bindparam, func, insert, select, tuple_, update
 from sqlalchemy.orm import Session, undefer
 
 from agents.base import (
@@ -137,7 +137,7 @@ def writable(session: Session, campaign_id: str, project_id: str | None) -> Camp
     return campaign
 
 
-def experiment_out(e: Experiment | Row) -> dict[str, Any]:
+def experiment_out(e: Experiment | Row | dict[str, Any]) -> dict[str, Any]:
     return ExperimentOut.model_validate(e, from_attributes=True).model_dump(mode="json")
 
 
@@ -546,6 +546,9 @@ def _next_number(session: Session, campaign_id: str) -> int:
     return (last or 0) + 1
 
 
+_INSERT_EXPERIMENTS = insert(Experiment.__table__)
+
+
 def _write_proposal(
     session: Session,
     campaign_id: str,
@@ -553,26 +556,32 @@ def _write_proposal(
     proposal: Proposal,
     proposed_by: str,
     job_id: str | None,
-) -> list[Experiment]:
+) -> list[dict[str, Any]]:
+    """The proposed experiments' rows, inserted with one Core statement (the ORM's unit of
+    work cost more than the insert itself)."""
     number = _next_number(session, campaign_id)
     space = setup.space
+    now = utcnow()
     rows = []
     for i, point in enumerate(proposal.points):
         index = None if proposal.candidate_index is None else int(proposal.candidate_index[i])
         parameters = dict(space.candidates[index]) if index is not None else space.decode(point)
         rows.append(
-            Experiment(
-                campaign_id=campaign_id,
-                number=number + i,
-                parameters=parameters,
-                candidate_index=index,
-                status="pending",
-                proposed_by=proposed_by,
-                job_id=job_id,
-            )
+            {
+                "id": new_id(),
+                "campaign_id": campaign_id,
+                "number": number + i,
+                "parameters": parameters,
+                "candidate_index": index,
+                "status": "pending",
+                "value": None,
+                "proposed_by": proposed_by,
+                "job_id": job_id,
+                "created_at": now,
+                "completed_at": None,
+            }
         )
-    session.add_all(rows)
-    session.flush()
+    session.execute(_INSERT_EXPERIMENTS, rows)
     return rows
 
 

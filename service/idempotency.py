@@ -14,12 +14,13 @@ import hashlib
 from collections.abc import Callable
 from typing import Any
 
+from sqlalchemy import insert
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from service.db import Database
 from service.errors import Problem
-from service.models import IdempotencyRecord
+from service.models import IdempotencyRecord, utcnow
 
 # Rejections that a repeat of the same request would meet again, so it is answered alike.
 REMEMBERED = (403, 404, 409, 422)
@@ -58,19 +59,21 @@ class Claim:
     def take(self, session: Session, status: int, body: Any) -> None:
         """In the transaction of the request's writes, with the response it returns."""
         session.flush()  # the request's own rows first: their errors are not the key's
-        session.add(
-            IdempotencyRecord(
-                scope=self.scope,
-                key=self.key,
-                fingerprint=self.print_,
-                response_status=status,
-                response_body=body,
-            )
-        )
+        record = {
+            "scope": self.scope,
+            "key": self.key,
+            "fingerprint": self.print_,
+            "response_status": status,
+            "response_body": body,
+            "created_at": utcnow(),
+        }
         try:
-            session.flush()
+            session.execute(_INSERT_RECORD, record)
         except IntegrityError:
             raise _KeyTaken from None
+
+
+_INSERT_RECORD = insert(IdempotencyRecord.__table__)  # Core: no unit of work for one row
 
 
 def _answer(answered: _Answered, print_: str) -> tuple[int, Any]:
