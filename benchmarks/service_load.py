@@ -2,6 +2,7 @@
 start with and without the persistent compilation cache, against a real ``basil serve``.
 
     python benchmarks/service_load.py --json PATH [--repeats N] [--agent gp-ei] [--particles N]
+        [--postgres postgresql+psycopg://postgres@127.0.0.1:5432/test]
 
 - Load: 1, 8 and 32 concurrent clients, each on its own campaign (a 2-D box holding ten
   observations), each sending single proposals back to back and cancelling each proposed
@@ -25,12 +26,15 @@ start with and without the persistent compilation cache, against a real ``basil 
   cache that first run filled.
 ``--particles`` gives every campaign that planning budget instead of the agent's own, so
 that planning, the part merging can share, dominates a proposal's cost.
-Clients and server share this machine's cores; SQLite.
+Clients and server share this machine's cores. The database is SQLite, or with
+``--postgres`` a scratch database on that PostgreSQL server for the load and the ceiling
+(dropped afterwards; cold start stays on SQLite, since it measures compilation).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
@@ -47,7 +51,7 @@ from rich.table import Table
 if __name__ == "__main__":
     sys.path[0] = str(Path(__file__).resolve().parent.parent)  # see benchmarks/service.py
 
-from benchmarks.server_process import ServerProcess  # noqa: E402
+from benchmarks.server_process import ServerProcess, scratch_postgres_database  # noqa: E402
 from service.client import BasilClient  # noqa: E402
 
 BOX = {"parameters": [{"name": f"x{i}", "type": "continuous", "low": 0.0, "high": 1.0}
@@ -181,12 +185,13 @@ def _arrivals(server: ServerProcess, campaigns: list[str], rate: float, seconds:
 
 
 def load_runs(root: Path, agent: str, repeats: int, rates: list[float], arrival_seconds: float,
-              console: Console, particles: int | None = None) -> tuple[list[dict], list[dict]]:
+              console: Console, particles: int | None = None,
+              database_url: str | None = None) -> tuple[list[dict], list[dict]]:
     data_dir = root / "load"
     rows, arrival_rows = [], []
     for merge in (False, True):
         env = {"BASIL_MERGE_PROPOSALS": str(merge).lower(), "BASIL_WARM_UP": "true"}
-        with ServerProcess(data_dir, env=env) as server:
+        with ServerProcess(data_dir, database_url, env=env) as server:
             console.log(f"merge={merge}: warm-up took {server.wait_for_warm_up():.1f} s more")
             with BasilClient(server.base_url, server.admin_key, timeout=120.0) as admin:
                 existing = [c["id"] for c in admin.iter_campaigns()]
@@ -204,9 +209,11 @@ def load_runs(root: Path, agent: str, repeats: int, rates: list[float], arrival_
     return rows, arrival_rows
 
 
-def ceiling_run(root: Path, repeats: int, console: Console) -> dict:
+def ceiling_run(root: Path, repeats: int, console: Console,
+                database_url: str | None = None) -> dict:
     """The closed-loop load at the most clients with ``CEILING_AGENT`` (see the docstring)."""
-    with ServerProcess(root / "ceiling", env={"BASIL_WARM_UP": "false"}) as server:
+    env = {"BASIL_WARM_UP": "false"}
+    with ServerProcess(root / "ceiling", database_url, env=env) as server:
         with BasilClient(server.base_url, server.admin_key, timeout=120.0) as admin:
             campaigns = [_seeded_campaign(admin, CEILING_AGENT, s)
                          for s in range(max(CONCURRENCY))]
@@ -255,6 +262,8 @@ def main() -> None:
     parser.add_argument("--rates", default="8,16,32",
                         help="open-loop total arrival rates, proposals/s ('' for none)")
     parser.add_argument("--arrival-seconds", type=float, default=20.0)
+    parser.add_argument("--postgres", default=None, metavar="URL",
+                        help="run the load on a scratch database of this PostgreSQL server")
     parser.add_argument("--particles", type=int, default=None,
                         help="the campaigns' planning budget (default: the agent's own); a "
                         "larger one makes planning, the part merging shares, dominate")
@@ -262,11 +271,14 @@ def main() -> None:
     rates = [float(r) for r in args.rates.split(",") if r]
     console = Console()
     load_before = os.getloadavg()
-    with tempfile.TemporaryDirectory(prefix="basil-load-") as tmp:
+    scratch = (scratch_postgres_database(args.postgres) if args.postgres
+               else contextlib.nullcontext())
+    with tempfile.TemporaryDirectory(prefix="basil-load-") as tmp, scratch as database_url:
         root = Path(tmp)
         rows, arrival_rows = load_runs(root, args.agent, args.repeats, rates,
-                                       args.arrival_seconds, console, args.particles)
-        ceiling = ceiling_run(root, args.repeats, console)
+                                       args.arrival_seconds, console, args.particles,
+                                       database_url)
+        ceiling = ceiling_run(root, args.repeats, console, database_url)
         cold = cold_start(root, args.agent)
     ratios = summarise(rows)
     alone_32 = next(r for r in rows if not r["merge"] and r["clients"] == max(CONCURRENCY))
@@ -281,7 +293,7 @@ def main() -> None:
                                 >= TARGETS["throughput_ratio_32"]},
     }
     result = {"agent": args.agent, "particles": args.particles, "repeats": args.repeats,
-              "load": rows,
+              "database": "postgresql" if args.postgres else "sqlite", "load": rows,
               "arrivals": arrival_rows, "ceiling": ceiling, "ratios": ratios,
               "cold_start": cold, "targets": checks, "machine": platform.platform(),
               "cpus": os.cpu_count(), "load_average_before": load_before,
@@ -290,8 +302,8 @@ def main() -> None:
     args.json.write_text(json.dumps(result, indent=2))
 
     budget = f", {args.particles} particles" if args.particles else ""
-    table = Table(title=f"proposal load, {args.agent}{budget}, single proposals, own campaign "
-                  "each")
+    table = Table(title=f"proposal load, {args.agent}{budget}, {result['database']}, single "
+                  "proposals, own campaign each")
     for column in ("merge", "clients", "p50 ms", "p99 ms", "proposals/s", "mean batch",
                    "server CPU ms", "planner ms", "planner busy"):
         table.add_column(column, justify="right")
