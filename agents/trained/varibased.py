@@ -11,8 +11,9 @@ standardised with the statistics the model card records for the training prior t
 is told to assume (``prior``; for real campaigns, the outcome scale is the caller's to
 match). ``propose`` fantasises pending experiments and earlier batch items with outcomes
 sampled from the agent's own predictive, then plans with belief-SMC; the root estimate's
-most probable atom is proposed. Over a pool the atoms are unused candidates drawn by the
-policy density (repeats within one imagined path are allowed).
+most probable atom is proposed in a box, its arm with the most mass among arms. Over a pool
+the atoms are unused candidates drawn by the policy density (repeats within one imagined
+path are allowed).
 """
 
 from __future__ import annotations
@@ -258,7 +259,7 @@ class _Trained(Agent):
     # The searches read ``self.params`` inside the trace (``self`` is static): constants too.
     def _box_action(self, config: SMCConfig, key, hyper):
         out = run_smc(self.params, key, hyper, model=self.planning.model, config=config)
-        return self.planning.action_vector(out.root_actions[jnp.argmax(out.root_probs)])
+        return self.planning.action_vector(self.planning.decision(out.root_actions, out.root_probs))
 
     @functools.partial(jax.jit, static_argnums=(0, 1))
     def _plan_box(self, config: SMCConfig, key, hyper):

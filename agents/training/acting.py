@@ -34,7 +34,7 @@ def act(
     greedy: bool = False,
 ) -> Decision:
     """Decide for a batch [N] of hyper-states. ``search=False`` samples the policy prior
-    (K atoms, uniform weights); ``greedy`` takes the most probable atom, else a sample."""
+    (K atoms, uniform weights); ``greedy`` takes ``planning.decision``, else samples an atom."""
     n = hyper.features.t.shape[0]
     plan_key, pick_key = jax.random.split(key)
     keys = jax.random.split(plan_key, n)
@@ -48,10 +48,11 @@ def act(
         probs = jnp.full(atoms.shape[:2], 1.0 / smc.num_particles)
         value = jax.vmap(planning.model.value, (None, 0))(params, hyper)
     if greedy:
-        pick = jnp.argmax(probs, axis=-1)
+        chosen = jax.vmap(planning.decision)(atoms, probs)
     else:
         pick = jax.random.categorical(pick_key, jnp.log(probs + 1e-30))
-    chosen = jnp.take_along_axis(atoms, pick.reshape((n,) + (1,) * (atoms.ndim - 1)), 1)[:, 0]
+        chosen = jnp.take_along_axis(atoms, pick.reshape((n,) + (1,) * (atoms.ndim - 1)), 1)
+        chosen = chosen[:, 0]
     to_vec = jax.vmap(planning.action_vector)
     return Decision(to_vec(chosen), jax.vmap(to_vec)(atoms), probs, value)
 
@@ -127,7 +128,7 @@ def held_out_regret(
     greedy: bool = True,
 ) -> Regret:
     """One campaign per task key [n] for every group and reward mode, acting as the hosted
-    agent does (belief-SMC, the most probable root atom when ``greedy``)."""
+    agent does (belief-SMC, ``planning.decision`` when ``greedy``)."""
 
     def policy(act_key, hyper):
         return act(planning, smc, params, act_key, hyper, search=search, greedy=greedy).action

@@ -13,7 +13,14 @@ from agents.networks.model import BeliefAgentNet, NetworkConfig, params_from_byt
 from agents.training import buffer as replay
 from agents.training.acting import bandit_belief_gap
 from agents.training.belief_model import BeliefPlanning
-from agents.training.tasks import Features, advance, bandit_family, family_from_json, reward_for
+from agents.training.tasks import (
+    Features,
+    advance,
+    bandit_family,
+    continuous_family,
+    family_from_json,
+    reward_for,
+)
 from agents.training.train import CHECKPOINTS, _learning_curve, load_state, save_state
 from agents.training.varibased import VariBAsED, VariBAsEDConfig
 
@@ -205,3 +212,14 @@ def test_train_ships_the_best_held_out_evaluation(bandit_run, tmp_path, monkeypa
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     pairs = zip(jax.tree.leaves(shipped), jax.tree.leaves(seen[2]), strict=True)
     assert any(not np.array_equal(a, b) for a, b in pairs)
+
+
+def test_decision_adds_up_atoms_that_repeat_an_arm():
+    """Among arms the planner takes the arm with the most root mass, not the single most
+    probable atom; in a box, the most probable atom."""
+    arms = BeliefPlanning(None, bandit_family(arms=(2, 3), horizon=10))
+    atoms, probs = jnp.array([0, 1, 1]), jnp.array([0.4, 0.3, 0.3])
+    assert int(arms.decision(atoms, probs)) == 1
+    box = BeliefPlanning(None, continuous_family())
+    points = jnp.array([[0.1, 0.2, 0.3, 0.4], [0.9, 0.8, 0.7, 0.6]])
+    np.testing.assert_array_equal(box.decision(points, jnp.array([0.3, 0.7])), points[1])
