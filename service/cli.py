@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+from pathlib import Path
 
 import typer
 
@@ -94,6 +95,11 @@ def train(
     particles: int = typer.Option(16, help="planner particles while acting (VariBAsED)"),
     depth: int = typer.Option(2, help="planner depth while acting (VariBAsED)"),
     resume: bool = typer.Option(False, help="continue from the saved training state"),
+    init_from: Path | None = typer.Option(
+        None, help="start from this checkpoint's parameters (fine-tuning; VariBAsED)"
+    ),
+    learning_rate: float | None = typer.Option(None, help="replace the preset's (VariBAsED)"),
+    decay: bool = typer.Option(False, help="cosine-decay the learning rate to a tenth"),
 ) -> None:
     """Train a shipped agent; writes its checkpoint and model card to agents/checkpoints/."""
     if agent not in TRAINABLE:
@@ -114,6 +120,9 @@ def train(
         particles=particles,
         depth=depth,
         resume=resume,
+        init_from=init_from,
+        learning_rate=learning_rate,
+        decay=decay,
     )
     typer.echo(f"checkpoint written to {path}")
 

@@ -31,7 +31,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from agents.belief import ood
-from agents.networks.model import NetworkConfig, params_to_bytes
+from agents.networks.model import NetworkConfig, params_from_bytes, params_to_bytes
 from agents.planning.smc import SMCConfig
 from agents.training.acting import (
     OOD_WINDOW,
@@ -169,23 +169,40 @@ def train(
     out_dir: Path = CHECKPOINTS,
     work_dir: Path = WORK_DIR,
     resume: bool = False,
+    init_from: Path | None = None,
+    learning_rate: float | None = None,
+    decay: bool = False,
 ) -> Path:
     """Train ``agent`` for ``steps`` env steps (or ``minutes`` of wall time, whichever comes
-    first); returns the checkpoint path. Held-out regret every ``eval_every`` iterations."""
+    first); returns the checkpoint path. Held-out regret every ``eval_every`` iterations.
+
+    ``init_from`` starts from a checkpoint's parameters (same network; fresh optimiser and
+    streams) and its model card's history is carried into the new card, so a fine-tuned
+    agent's card still gives its whole training time. ``learning_rate`` replaces the
+    preset's; ``decay`` cosine-decays it to a tenth over the ``steps`` of this run."""
     console = Console(stderr=True)
     # Compiling the training step dominates short runs on a CPU: keep compiled executables.
     jax.config.update("jax_compilation_cache_dir", str(Path(work_dir) / "jax-cache"))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     family, config, network = preset(agent, particles, depth)
+    steps_per_iteration = config.envs_per_group * len(family.groups) * config.unroll
+    iterations = max(1, steps // steps_per_iteration)
+    config = dataclasses.replace(
+        config,
+        learning_rate=config.learning_rate if learning_rate is None else learning_rate,
+        decay_updates=iterations * config.updates_per_iteration if decay else 0,
+    )
     net_config = NetworkConfig(family.action_kind, family.action_dim, family.state_dim, **network)
     alg = VariBAsED(net_config, family, config)
     state = alg.init(jax.random.key(seed))
+    warm_start = None
+    if init_from is not None:
+        state, warm_start = _warm_started(alg, state, Path(init_from), seed)
+        console.print(f"starting from the parameters of {init_from}")
     state_path = Path(work_dir) / f"{agent}.state"
     if resume and state_path.exists():
         state = load_state(state_path, state)
         console.print(f"resumed from {state_path} at iteration {int(state.iteration)}")
-    steps_per_iteration = alg.num_envs * config.unroll
-    iterations = max(1, steps // steps_per_iteration)
     start, history, held_out = time.time(), [], {}
     best: _Best | None = None
     columns = (
@@ -256,7 +273,11 @@ def train(
         eval_every=eval_every,
         eval_tasks=eval_tasks,
         resume=resume,
+        init_from=None if init_from is None else str(init_from),
+        learning_rate=learning_rate,
+        decay=decay,
     )
+    earlier_wall = warm_start["total_wall_time_s"] if warm_start else 0.0
     card = {
         "agent": agent,
         "command": " ".join(sys.argv),
@@ -268,6 +289,8 @@ def train(
         "hyperparameters": dataclasses.asdict(config),
         "planner_default": {"particles": 64, "depth": 4},
         "wall_time_s": round(wall, 1),
+        "total_wall_time_s": round(earlier_wall + wall, 1),
+        "warm_start": warm_start,
         "env_steps": history[-1]["env_steps"] if history else 0,
         "iterations": int(state.iteration),
         "device": jax.devices()[0].device_kind,
@@ -287,6 +310,21 @@ def train(
     (out_dir / f"{agent}.json").write_text(json.dumps(card, indent=2) + "\n")
     console.print(f"wrote {checkpoint} ({checkpoint.stat().st_size / 1e6:.2f} MB), {wall:.0f} s")
     return checkpoint
+
+
+def _warm_started(alg: VariBAsED, state: TrainState, checkpoint: Path, seed: int):
+    """``state`` with the checkpoint's parameters, a fresh optimiser and streams acting on
+    them; and what the checkpoint's card says of the training that made it."""
+    net_config, params = params_from_bytes(checkpoint.read_bytes())
+    if net_config != alg.net_config:
+        raise ValueError(f"{checkpoint} holds another network: {net_config.to_json()}")
+    streams = alg.init_streams(params, jax.random.fold_in(jax.random.key(seed), 1))
+    state = state._replace(params=params, opt_state=alg.optimizer.init(params), streams=streams)
+    card_path = checkpoint.with_suffix(".json")
+    card = json.loads(card_path.read_text()) if card_path.exists() else {}
+    wall = card.get("total_wall_time_s", card.get("wall_time_s", 0.0))
+    earlier = {k: card.get(k) for k in ("call", "date", "wall_time_s", "env_steps", "warm_start")}
+    return state, {"checkpoint": checkpoint.name, "total_wall_time_s": wall, "earlier": earlier}
 
 
 def _learning_curve(history: list[dict], points: int = 50) -> list[dict]:

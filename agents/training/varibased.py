@@ -90,6 +90,10 @@ class VariBAsEDConfig:
     kl_coef: float = 0.01
     elbo_samples: int = 4  # (source: 10)
     learning_rate: float = 3e-3
+    # Cosine decay of the learning rate to ``final_learning_fraction`` of it over this many
+    # optimiser updates (0: constant). A constant 3e-3 leaves the belief's predictive noisy.
+    decay_updates: int = 0
+    final_learning_fraction: float = 0.1
     weight_decay: float = 1e-6
     acting: Literal["planner", "prior"] = "planner"  # "prior": sample pi (no search)
     # Behaviour: with this probability a uniform action of the task's frame replaces the
@@ -171,6 +175,14 @@ def standard_normal(latent_dim: int) -> Gaussian:
     return Gaussian(zeros, zeros)
 
 
+def learning_rate_schedule(config: VariBAsEDConfig) -> optax.ScalarOrSchedule:
+    if config.decay_updates <= 0:
+        return config.learning_rate
+    return optax.cosine_decay_schedule(
+        config.learning_rate, config.decay_updates, alpha=config.final_learning_fraction
+    )
+
+
 class VariBAsED:
     """The training algorithm for one (network config, task family, training config)."""
 
@@ -181,7 +193,7 @@ class VariBAsED:
         self.optimizer = optax.chain(
             optax.clip(1.0),
             optax.clip_by_global_norm(1.0),
-            optax.adamw(config.learning_rate, weight_decay=config.weight_decay),
+            optax.adamw(learning_rate_schedule(config), weight_decay=config.weight_decay),
         )
         self.num_envs = config.envs_per_group * len(family.groups)
         self.iterate = jax.jit(self._iterate)

@@ -214,6 +214,41 @@ def test_train_ships_the_best_held_out_evaluation(bandit_run, tmp_path, monkeypa
     assert any(not np.array_equal(a, b) for a, b in pairs)
 
 
+def test_warm_start_takes_the_checkpoint_and_adds_up_training_time(bandit_run, tmp_path):
+    """``init_from``: the run starts from the checkpoint's parameters with a fresh optimiser,
+    and its card's total wall time is the earlier card's plus its own."""
+    from agents.networks.model import params_to_bytes
+    from agents.training.train import _warm_started
+
+    alg, _, trained, _ = bandit_run
+    checkpoint = tmp_path / "varibased-bandit.msgpack"
+    checkpoint.write_bytes(params_to_bytes(alg.net_config, trained.params))
+    checkpoint.with_suffix(".json").write_text(json.dumps({"wall_time_s": 600.0, "call": "x"}))
+    state, warm_start = _warm_started(alg, alg.init(jax.random.key(3)), checkpoint, seed=3)
+    for a, b in zip(jax.tree.leaves(state.params), jax.tree.leaves(trained.params), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    fresh = alg.optimizer.init(trained.params)
+    for a, b in zip(jax.tree.leaves(state.opt_state), jax.tree.leaves(fresh), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert warm_start["total_wall_time_s"] == 600.0
+    assert warm_start["earlier"]["call"] == "x"
+    other = dataclasses.replace(alg.net_config, features=alg.net_config.features * 2)
+    checkpoint.write_bytes(params_to_bytes(other, trained.params))
+    with pytest.raises(ValueError, match="another network"):
+        _warm_started(alg, state, checkpoint, seed=3)
+
+
+def test_learning_rate_decays_to_its_final_fraction():
+    from agents.training.varibased import learning_rate_schedule
+
+    assert learning_rate_schedule(TINY) == TINY.learning_rate  # constant by default
+    decayed = dataclasses.replace(TINY, decay_updates=100, final_learning_fraction=0.1)
+    schedule = learning_rate_schedule(decayed)
+    np.testing.assert_allclose(schedule(0), TINY.learning_rate, rtol=1e-6)
+    np.testing.assert_allclose(schedule(100), 0.1 * TINY.learning_rate, rtol=1e-6)
+    assert schedule(50) < schedule(10)
+
+
 def test_decision_adds_up_atoms_that_repeat_an_arm():
     """Among arms the planner takes the arm with the most root mass, not the single most
     probable atom; in a box, the most probable atom."""
