@@ -43,7 +43,7 @@ from agents.training.acting import (
 )
 from agents.training.belief_model import BeliefPlanning
 from agents.training.tasks import TaskFamily, bandit_family, continuous_family
-from agents.training.varibased import TrainState, VariBAsED, VariBAsEDConfig
+from agents.training.varibased import TrainState, VariBAsED, VariBAsEDConfig, parallel_envs
 
 CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
 WORK_DIR = Path(".basil") / "train"
@@ -185,7 +185,7 @@ def train(
     jax.config.update("jax_compilation_cache_dir", str(Path(work_dir) / "jax-cache"))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     family, config, network = preset(agent, particles, depth)
-    steps_per_iteration = config.envs_per_group * len(family.groups) * config.unroll
+    steps_per_iteration = parallel_envs(config, family) * config.unroll
     iterations = max(1, steps // steps_per_iteration)
     config = dataclasses.replace(
         config,

@@ -183,6 +183,12 @@ def learning_rate_schedule(config: VariBAsEDConfig) -> optax.ScalarOrSchedule:
     )
 
 
+def parallel_envs(config: VariBAsEDConfig, family: TaskFamily) -> int:
+    """Task streams run side by side: ``envs_per_group`` for each group of the family (one
+    iteration takes ``unroll`` steps in each)."""
+    return config.envs_per_group * len(family.groups)
+
+
 class VariBAsED:
     """The training algorithm for one (network config, task family, training config)."""
 
@@ -195,7 +201,7 @@ class VariBAsED:
             optax.clip_by_global_norm(1.0),
             optax.adamw(learning_rate_schedule(config), weight_decay=config.weight_decay),
         )
-        self.num_envs = config.envs_per_group * len(family.groups)
+        self.num_envs = parallel_envs(config, family)
         self.iterate = jax.jit(self._iterate)
         self.init = jax.jit(self._init)
 
