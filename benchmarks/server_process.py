@@ -45,7 +45,8 @@ def free_port() -> int:
 class ServerProcess:
     """One ``basil serve`` child process (and any ``basil worker``s). ``database_url=None``
     (or a SQLite URL) uses the embedded default: SQLite under ``data_dir``. The port and the
-    admin key survive restarts; ``stop``, ``kill`` and ``restart`` act on the API process."""
+    admin key survive restarts; ``stop``, ``kill`` and ``restart`` act on the API process.
+    ``api_workers > 1`` runs ``basil serve --workers N`` (PostgreSQL only)."""
 
     def __init__(
         self,
@@ -54,6 +55,7 @@ class ServerProcess:
         *,
         env: dict[str, str] | None = None,
         ready_timeout: float = 120.0,
+        api_workers: int = 1,
     ):
         self.data_dir = Path(data_dir)
         self.data_dir.mkdir(parents=True, exist_ok=True)
@@ -65,6 +67,7 @@ class ServerProcess:
         self.log_path = self.data_dir / "server.log"
         self.ready_timeout = ready_timeout
         self._extra_env = env or {}
+        self.api_workers = api_workers
         self.process: subprocess.Popen | None = None
         self.workers: list[subprocess.Popen] = []
 
@@ -91,10 +94,10 @@ class ServerProcess:
             env["BASIL_DATABASE_URL"] = self.database_url
         return env
 
-    def _spawn(self, command: str, log_path: Path) -> subprocess.Popen:
+    def _spawn(self, command: str, log_path: Path, *args: str) -> subprocess.Popen:
         with log_path.open("ab") as log:
             return subprocess.Popen(
-                [sys.executable, "-m", "service.cli", command],
+                [sys.executable, "-m", "service.cli", command, *args],
                 env=self._env(), stdout=log, stderr=subprocess.STDOUT,
                 cwd=Path(__file__).resolve().parent.parent,
             )
@@ -102,7 +105,8 @@ class ServerProcess:
     def start(self) -> ServerProcess:
         if self.running:
             raise RuntimeError("server already running")
-        self.process = self._spawn("serve", self.log_path)
+        workers = ("--workers", str(self.api_workers)) if self.api_workers > 1 else ()
+        self.process = self._spawn("serve", self.log_path, *workers)
         self._wait_ready()
         return self
 

@@ -2,7 +2,7 @@
 start with and without the persistent compilation cache, against a real ``basil serve``.
 
     python benchmarks/service_load.py --json PATH [--repeats N] [--agent gp-ei] [--particles N]
-        [--postgres postgresql+psycopg://postgres@127.0.0.1:5432/test]
+        [--postgres postgresql+psycopg://postgres@127.0.0.1:5432/test [--api-workers N]]
 
 - Load: 1, 8 and 32 concurrent clients, each on its own campaign (a 2-D box holding ten
   observations), each sending single proposals back to back and cancelling each proposed
@@ -24,6 +24,10 @@ start with and without the persistent compilation cache, against a real ``basil 
 - Cold start: time from spawning ``basil serve`` (warm-up off) to the answer of the first
   proposal on an existing campaign, once with an empty compilation cache, once with the
   cache that first run filled.
+``--api-workers N`` (with ``--postgres``) runs the load and the ceiling against ``basil serve
+--workers N``: the server's CPU is then that of the whole process tree, and the planner
+figures (mean batch, planner time and busy share) are left out, since each process keeps
+its own ``/metrics`` and a scrape reaches one of them.
 ``--particles`` gives every campaign that planning budget instead of the agent's own, so
 that planning, the part merging can share, dominates a proposal's cost.
 Clients and server share this machine's cores. The database is SQLite, or with
@@ -83,16 +87,35 @@ def _seeded_campaign(client: BasilClient, agent: str, seed: int,
     return cid
 
 
-def _usage(server: ServerProcess) -> dict[str, float]:
+def _process_tree_cpu_s(pid: int) -> float:
+    """CPU seconds of process ``pid`` and its descendants so far (Linux ``/proc``)."""
+    stats = {}
+    for path in Path("/proc").glob("[0-9]*/stat"):
+        with contextlib.suppress(OSError):
+            fields = path.read_text().rsplit(")", 1)[1].split()
+            stats[int(path.parent.name)] = (int(fields[1]), int(fields[11]) + int(fields[12]))
+    tree, ticks = {pid}, 0
+    for child in sorted(stats):  # children have larger pids than their parent, bar wrap-around
+        if stats[child][0] in tree:
+            tree.add(child)
+    for member in tree:
+        ticks += stats.get(member, (0, 0))[1]
+    return ticks / os.sysconf("SC_CLK_TCK")
+
+
+def _usage(server: ServerProcess) -> dict[str, float | None]:
     """Counters of the server so far: planner calls, experiments planned and planner wall
-    seconds (its ``/metrics``), and the server process's CPU seconds (Linux ``/proc``)."""
+    seconds (its ``/metrics``; None with several API processes, see the docstring), and the
+    server's CPU seconds."""
+    cpu_s = _process_tree_cpu_s(server.process.pid)
+    if server.api_workers > 1:
+        return {"calls": None, "planned": None, "planner_s": None, "cpu_s": cpu_s}
     totals = server.metric_totals()
-    stat = Path(f"/proc/{server.process.pid}/stat").read_text().rsplit(")", 1)[1].split()
     return {
         "calls": totals.get("basil_planner_batch_size_count", 0.0),
         "planned": totals.get("basil_planner_batch_size_sum", 0.0),
         "planner_s": totals.get("basil_planner_duration_seconds_sum", 0.0),
-        "cpu_s": (int(stat[11]) + int(stat[12])) / os.sysconf("SC_CLK_TCK"),
+        "cpu_s": cpu_s,
     }
 
 
@@ -100,9 +123,13 @@ def _usage_between(before: dict, after: dict, proposals: int, wall: float) -> di
     """Per proposal cycle (a proposal and its cancel): the mean merged batch, the server's
     CPU time and the planner's wall time; and the share of the run the planner was busy.
     Merging can only shrink the planner's part: these say how much there is to shrink."""
+    server_cpu_ms = 1000.0 * (after["cpu_s"] - before["cpu_s"]) / proposals
+    if after["calls"] is None:
+        return {"mean_batch": None, "server_cpu_ms": server_cpu_ms, "planner_ms": None,
+                "planner_busy": None}
     d = {k: after[k] - before[k] for k in before}
     return {"mean_batch": d["planned"] / max(d["calls"], 1.0),
-            "server_cpu_ms": 1000.0 * d["cpu_s"] / proposals,
+            "server_cpu_ms": server_cpu_ms,
             "planner_ms": 1000.0 * d["planner_s"] / proposals,
             "planner_busy": d["planner_s"] / wall}
 
@@ -186,12 +213,13 @@ def _arrivals(server: ServerProcess, campaigns: list[str], rate: float, seconds:
 
 def load_runs(root: Path, agent: str, repeats: int, rates: list[float], arrival_seconds: float,
               console: Console, particles: int | None = None,
-              database_url: str | None = None) -> tuple[list[dict], list[dict]]:
+              database_url: str | None = None,
+              api_workers: int = 1) -> tuple[list[dict], list[dict]]:
     data_dir = root / "load"
     rows, arrival_rows = [], []
     for merge in (False, True):
         env = {"BASIL_MERGE_PROPOSALS": str(merge).lower(), "BASIL_WARM_UP": "true"}
-        with ServerProcess(data_dir, database_url, env=env) as server:
+        with ServerProcess(data_dir, database_url, env=env, api_workers=api_workers) as server:
             console.log(f"merge={merge}: warm-up took {server.wait_for_warm_up():.1f} s more")
             with BasilClient(server.base_url, server.admin_key, timeout=120.0) as admin:
                 existing = [c["id"] for c in admin.iter_campaigns()]
@@ -210,10 +238,11 @@ def load_runs(root: Path, agent: str, repeats: int, rates: list[float], arrival_
 
 
 def ceiling_run(root: Path, repeats: int, console: Console,
-                database_url: str | None = None) -> dict:
+                database_url: str | None = None, api_workers: int = 1) -> dict:
     """The closed-loop load at the most clients with ``CEILING_AGENT`` (see the docstring)."""
     env = {"BASIL_WARM_UP": "false"}
-    with ServerProcess(root / "ceiling", database_url, env=env) as server:
+    with ServerProcess(root / "ceiling", database_url, env=env,
+                       api_workers=api_workers) as server:
         with BasilClient(server.base_url, server.admin_key, timeout=120.0) as admin:
             campaigns = [_seeded_campaign(admin, CEILING_AGENT, s)
                          for s in range(max(CONCURRENCY))]
@@ -245,6 +274,10 @@ def cold_start(root: Path, agent: str) -> dict:
             "ratio_without_over_with": without / with_cache}
 
 
+def _shown(value: float | None, spec: str) -> str:
+    return "-" if value is None else format(value, spec)
+
+
 def summarise(rows: list[dict]) -> dict:
     by = {(r["merge"], r["clients"]): r for r in rows}
     return {
@@ -267,7 +300,12 @@ def main() -> None:
     parser.add_argument("--particles", type=int, default=None,
                         help="the campaigns' planning budget (default: the agent's own); a "
                         "larger one makes planning, the part merging shares, dominate")
+    parser.add_argument("--api-workers", type=int, default=1,
+                        help="API processes of the server under load (more than 1 needs "
+                        "--postgres)")
     args = parser.parse_args()
+    if args.api_workers > 1 and not args.postgres:
+        parser.error("--api-workers above 1 needs --postgres (SQLite takes one API process)")
     rates = [float(r) for r in args.rates.split(",") if r]
     console = Console()
     load_before = os.getloadavg()
@@ -277,8 +315,8 @@ def main() -> None:
         root = Path(tmp)
         rows, arrival_rows = load_runs(root, args.agent, args.repeats, rates,
                                        args.arrival_seconds, console, args.particles,
-                                       database_url)
-        ceiling = ceiling_run(root, args.repeats, console, database_url)
+                                       database_url, args.api_workers)
+        ceiling = ceiling_run(root, args.repeats, console, database_url, args.api_workers)
         cold = cold_start(root, args.agent)
     ratios = summarise(rows)
     alone_32 = next(r for r in rows if not r["merge"] and r["clients"] == max(CONCURRENCY))
@@ -293,6 +331,7 @@ def main() -> None:
                                 >= TARGETS["throughput_ratio_32"]},
     }
     result = {"agent": args.agent, "particles": args.particles, "repeats": args.repeats,
+              "api_workers": args.api_workers,
               "database": "postgresql" if args.postgres else "sqlite", "load": rows,
               "arrivals": arrival_rows, "ceiling": ceiling, "ratios": ratios,
               "cold_start": cold, "targets": checks, "machine": platform.platform(),
@@ -302,16 +341,17 @@ def main() -> None:
     args.json.write_text(json.dumps(result, indent=2))
 
     budget = f", {args.particles} particles" if args.particles else ""
-    table = Table(title=f"proposal load, {args.agent}{budget}, {result['database']}, single "
-                  "proposals, own campaign each")
+    processes = f", {args.api_workers} API processes" if args.api_workers > 1 else ""
+    table = Table(title=f"proposal load, {args.agent}{budget}, {result['database']}{processes}, "
+                  "single proposals, own campaign each")
     for column in ("merge", "clients", "p50 ms", "p99 ms", "proposals/s", "mean batch",
                    "server CPU ms", "planner ms", "planner busy"):
         table.add_column(column, justify="right")
     for r in rows:
         table.add_row(str(r["merge"]), str(r["clients"]), f"{r['p50_ms']:.1f}",
-                      f"{r['p99_ms']:.1f}", f"{r['per_s']:.1f}", f"{r['mean_batch']:.1f}",
-                      f"{r['server_cpu_ms']:.1f}", f"{r['planner_ms']:.1f}",
-                      f"{r['planner_busy']:.0%}")
+                      f"{r['p99_ms']:.1f}", f"{r['per_s']:.1f}", _shown(r["mean_batch"], ".1f"),
+                      f"{r['server_cpu_ms']:.1f}", _shown(r["planner_ms"], ".1f"),
+                      _shown(r["planner_busy"], ".0%"))
     console.print(table)
     if arrival_rows:
         arrivals = Table(title=f"open-loop Poisson arrivals over {max(CONCURRENCY)} campaigns, "
@@ -320,7 +360,8 @@ def main() -> None:
             arrivals.add_column(column, justify="right")
         for r in arrival_rows:
             arrivals.add_row(str(r["merge"]), f"{r['rate']:.0f}", f"{r['achieved_per_s']:.1f}",
-                             f"{r['p50_ms']:.1f}", f"{r['p99_ms']:.1f}", f"{r['mean_batch']:.1f}")
+                             f"{r['p50_ms']:.1f}", f"{r['p99_ms']:.1f}",
+                             _shown(r["mean_batch"], ".1f"))
         console.print(arrivals)
     ratio_table = Table(title="merging / no merging (same run)")
     for column in ("clients", "throughput ratio", "p99 ratio"):
