@@ -27,7 +27,8 @@ start with and without the persistent compilation cache, against a real ``basil 
 ``--api-workers N`` (with ``--postgres``) runs the load and the ceiling against ``basil serve
 --workers N``: the server's CPU is then that of the whole process tree, and the planner
 figures (mean batch, planner time and busy share) are left out, since each process keeps
-its own ``/metrics`` and a scrape reaches one of them.
+its own ``/metrics`` and a scrape reaches one of them. The wait for the warm-up reads one
+process too; the processes warm up side by side, and the warm-up round of requests follows.
 ``--particles`` gives every campaign that planning budget instead of the agent's own, so
 that planning, the part merging can share, dominates a proposal's cost.
 Clients and server share this machine's cores. The database is SQLite, or with
