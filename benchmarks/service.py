@@ -42,8 +42,9 @@ from service.client import BasilClient, BasilError  # noqa: E402
 BOX = {"parameters": [{"name": f"x{i}", "type": "continuous", "low": 0.0, "high": 1.0}
                       for i in range(3)]}
 OBJECTIVE = {"name": "y", "goal": "maximize"}
-# Issue 6. The proposal target is set for ``varibased`` (K = 64, depth 4); every hosted
-# agent is held to it here so the table shows how far each one is.
+# Issue 6. The proposal target was set for ``varibased`` at K = 64, depth 4 (its default
+# then; each request now plans with its model card's default unless it names a budget);
+# every hosted agent is held to it here so the table shows how far each one is.
 TARGETS = {"ingestion_per_s_postgresql_32": 1000.0, "ingestion_p99_ms_postgresql_32": 50.0,
            "proposal_p50_ms_count_1": 25.0}
 

@@ -50,7 +50,6 @@ from agents.training.belief_model import BeliefPlanning, HyperState
 from agents.training.tasks import Features, Group, family_from_json
 
 CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
-DEFAULT_PARTICLES, DEFAULT_DEPTH = 64, 4
 
 
 def checkpoint_paths(name: str, directory: Path = CHECKPOINTS) -> tuple[Path, Path]:
@@ -85,10 +84,11 @@ def _request_keys(key: jax.Array, count: int):
     return fantasy_key, plan_key, slots[:, 0], slots[:, 1], slots[0, 0]
 
 
-def smc_config(budget: PlanningBudget) -> SMCConfig:
+def smc_config(budget: PlanningBudget, default: PlanningBudget) -> SMCConfig:
+    """The request's budget where it sets one, else the agent's default (its model card's)."""
     return SMCConfig(
-        num_particles=budget.particles or DEFAULT_PARTICLES,
-        depth=budget.depth or DEFAULT_DEPTH,
+        num_particles=budget.particles or default.particles,
+        depth=budget.depth or default.depth,
         resampling_period=2,
         temperature=0.1,
         message_passing=True,
@@ -138,6 +138,7 @@ class _Trained(Agent):
         self.pool_model = pool_model(self.planning)
         self.prior = prior or self.family.groups[0].prior
         self.ood = self.card["ood_statistics"]
+        self.planner_default = PlanningBudget(**self.card["planner_default"])
         self.version = f"{self.card['date']}+{'-'.join(self.ood_keys)}"
         self._carry_tree = jax.tree.structure(initial_carry(net_config))
         # Parameters bound as constants (as in rl2): the checkpoint's leaves are host arrays,
@@ -319,7 +320,8 @@ class _Trained(Agent):
         if len(pending):
             actions, live = padded_rows(self.action_vector(space, pending))
             hyper = self._fantasise_all(hyper, actions, live, fantasy_key)
-        return _Plan(request, smc_config(budget), hyper, plan_key, choose_keys, fantasy_keys, first)
+        config = smc_config(budget, self.planner_default)
+        return _Plan(request, config, hyper, plan_key, choose_keys, fantasy_keys, first)
 
     def _finish(self, plan: _Plan) -> Proposal:
         """The whole batch: each item is planned after the ones before it are fantasised."""

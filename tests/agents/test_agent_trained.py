@@ -68,6 +68,20 @@ def test_continuous_ood_score_is_the_calibrated_surprise_of_its_recent_observati
     assert_ring_score_matches_trace(continuous_agent, space)
 
 
+def test_a_request_without_a_budget_plans_with_the_model_cards(continuous_agent):
+    agent = continuous_agent
+    card = PlanningBudget(**agent.card["planner_default"])
+    other = PlanningBudget(particles=2 * card.particles, depth=card.depth + 1)
+    space = DesignSpace.build([{"name": "x", "type": "continuous", "low": 0.0, "high": 1.0}])
+    belief = agent.init_belief(space, seed=0)
+
+    def points(budget):
+        return agent.propose(space, belief, np.zeros((0, 1)), 3, budget, jax.random.key(5)).points
+
+    np.testing.assert_array_equal(points(PlanningBudget()), points(card))
+    assert not np.array_equal(points(PlanningBudget()), points(other))
+
+
 def test_batches_with_pending_experiments_and_pools(continuous_agent):
     agent = continuous_agent
     box = DesignSpace.build(
