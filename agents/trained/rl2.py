@@ -56,7 +56,14 @@ from agents.planning.batch import absorb_live, padded_rows
 from agents.space import DesignSpace
 from agents.training.belief_model import BeliefPlanning, HyperState
 from agents.training.rl2 import CHECKPOINT_DIR, Campaigns, load_checkpoint, rollout
-from agents.training.tasks import Features, Group, TaskFamily, feature_vector
+from agents.training.tasks import (
+    BELIEF_FEATURES,
+    Group,
+    TaskFamily,
+    feature_arrays,
+    feature_vector,
+    features_of,
+)
 
 CHECKPOINT = CHECKPOINT_DIR / "rl2.msgpack"
 # b2: fixed-size NLL ring buffer; b3: the campaign's ``reward`` key; b4: a 20-slot buffer;
@@ -114,7 +121,7 @@ class RL2Agent(Agent):
         if self.ood is not None and self.ood.get("score") != "gp-evidence":
             self.ood = None  # statistics of an older score would misread this one
         # The belief layout is part of the version: a snapshot of another layout is replayed.
-        self.version = f"{self.card['date']}+{BELIEF_LAYOUT}"
+        self.version = f"{self.card['date']}+{BELIEF_LAYOUT}+{BELIEF_FEATURES}"
         self.variant, self.window, self.prior_precision = (
             laplace_variant,
             laplace_window,
@@ -174,10 +181,7 @@ class RL2Agent(Agent):
         return belief | {
             "mean": hyper.belief.mean,
             "log_std": hyper.belief.log_std,
-            "t": hyper.features.t,
-            "best": hyper.features.best,
-            "best_found": hyper.features.best_found,
-            "mask": hyper.features.mask,
+            **feature_arrays(hyper.features),
             "laplace_inputs": lap.inputs,
             "laplace_count": lap.count,
             "precision": lap.precision,
@@ -188,12 +192,7 @@ class RL2Agent(Agent):
     def _unpack(self, belief: Belief) -> RL2State:
         structure = self._carry_structure
         leaves = [jnp.asarray(belief[f"carry_{i}"]) for i in range(structure.num_leaves)]
-        features = Features(
-            jnp.asarray(belief["t"], jnp.int32),
-            jnp.asarray(belief["best"], jnp.float32),
-            jnp.asarray(belief["best_found"], jnp.float32),
-            jnp.asarray(belief["mask"], jnp.float32),
-        )
+        features = features_of(belief)
         gaussian = Gaussian(jnp.asarray(belief["mean"]), jnp.asarray(belief["log_std"]))
         hyper = HyperState(jax.tree.unflatten(structure, leaves), gaussian, features)
         lap = laplace.LaplaceState(
@@ -241,7 +240,7 @@ class RL2Agent(Agent):
     def _absorb_fn(self, params, hyper: HyperState, lap, action_vec, outcome):
         """One observation: (next hyper-state, next Laplace state)."""
         new = self.planning.absorb(params, hyper, action_vec, outcome)
-        state = feature_vector(new.features, self.family.horizon)
+        state = feature_vector(new.features, self.family)
         u = jnp.concatenate([action_vec, outcome[None], state])
         phi = self._codec.to_phi(new.carry)
         return new, laplace.update(self._readout(params), lap, phi, u, self.variant)

@@ -47,7 +47,13 @@ from agents.planning.model import Model
 from agents.planning.smc import SMCConfig, run_smc
 from agents.space import DesignSpace
 from agents.training.belief_model import BeliefPlanning, HyperState
-from agents.training.tasks import Features, Group, family_from_json
+from agents.training.tasks import (
+    BELIEF_FEATURES,
+    Group,
+    family_from_json,
+    feature_arrays,
+    features_of,
+)
 
 CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
 
@@ -139,7 +145,7 @@ class _Trained(Agent):
         self.prior = prior or self.family.groups[0].prior
         self.ood = self.card["ood_statistics"]
         self.planner_default = PlanningBudget(**self.card["planner_default"])
-        self.version = f"{self.card['date']}+{'-'.join(self.ood_keys)}"
+        self.version = f"{self.card['date']}+{BELIEF_FEATURES}+{'-'.join(self.ood_keys)}"
         self._carry_tree = jax.tree.structure(initial_carry(net_config))
         # Parameters bound as constants (as in rl2): the checkpoint's leaves are host arrays,
         # and passing them made every call copy them to the device, half of an update's time.
@@ -176,10 +182,7 @@ class _Trained(Agent):
             log_std=hyper.belief.log_std,
             previous_mean=previous.mean,
             previous_log_std=previous.log_std,
-            t=hyper.features.t,
-            best=hyper.features.best,
-            best_found=hyper.features.best_found,
-            mask=hyper.features.mask,
+            **feature_arrays(hyper.features),
         )
         return belief
 
@@ -187,12 +190,7 @@ class _Trained(Agent):
         """The planner's hyper-state of a belief; ``as_array=np.asarray`` keeps it on the host
         (no device transfer per leaf) for stacking many campaigns at once."""
         leaves = [as_array(belief[f"carry_{i}"]) for i in range(self._carry_tree.num_leaves)]
-        features = Features(
-            as_array(belief["t"], np.int32),
-            as_array(belief["best"], np.float32),
-            as_array(belief["best_found"], np.float32),
-            as_array(belief["mask"], np.float32),
-        )
+        features = features_of(belief, as_array)
         carry = jax.tree.unflatten(self._carry_tree, leaves)
         return HyperState(
             carry, Gaussian(as_array(belief["mean"]), as_array(belief["log_std"])), features

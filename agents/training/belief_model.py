@@ -82,7 +82,7 @@ class BeliefPlanning:
         return jnp.argmax(action_probs(atoms, probs, self.family.action_dim))
 
     def features(self, state: HyperState) -> jax.Array:
-        return feature_vector(state.features, self.family.horizon)
+        return feature_vector(state.features, self.family)
 
     # --- hyper-state transitions ------------------------------------------------------
     def initial(self, params, group: Group, best_found: jax.Array) -> HyperState:
@@ -92,7 +92,7 @@ class BeliefPlanning:
 
     def absorb(self, params, state: HyperState, action_vec, outcome) -> HyperState:
         """One observed (standardised) outcome of the frame action ``action_vec``."""
-        features = advance(state.features, outcome)
+        features = advance(state.features, action_vec, outcome)
         return self._encode(params, state.carry, features, action_vec, outcome, False)
 
     def _encode(self, params, carry, features, action_vec, outcome, reset) -> HyperState:
@@ -103,7 +103,7 @@ class BeliefPlanning:
             carry,
             action_vec,
             jnp.asarray(outcome, jnp.float32),
-            feature_vector(features, self.family.horizon),
+            feature_vector(features, self.family),
             jnp.asarray(reset),
             method="encode_step",
         )

@@ -196,7 +196,7 @@ def rollout(
         jax.vmap(g.env.reset)(jax.random.split(k, per_group), task)[0]
         for g, task, k in zip(family.groups, campaigns.tasks, reset_keys, strict=True)
     ]
-    to_vector = jax.vmap(lambda f: feature_vector(f, family.horizon))
+    to_vector = jax.vmap(lambda f: feature_vector(f, family))
 
     def one_step(loop, inputs):
         carry, features, prev_action, prev_outcome = loop
@@ -220,7 +220,7 @@ def rollout(
         r = jax.vmap(reward_for)(features, outcome)
         record = (prev_action, prev_outcome, state, pre_tanh, action)
         record += (masked_log_prob(dist, pre_tanh, features.mask), value, r, outcome, true_value)
-        return (carry, jax.vmap(advance)(features, outcome), action, outcome), record
+        return (carry, jax.vmap(advance)(features, action, outcome), action, outcome), record
 
     loop = (carry, features, jnp.zeros((batch, family.action_dim)), jnp.zeros((batch,)))
     steps = (jnp.arange(family.horizon), jax.random.split(key, family.horizon))

@@ -5,9 +5,14 @@ static settings (prior, D or k). All groups share one action frame of ``action_d
 coordinates (D_max box coordinates in [0, 1], or k_max one-hot arms) and one state vector
 
     features = [t / T, best_so_far, best_found_mode, mask_1 .. mask_A]
+               (+ [top, incumbent_1 .. incumbent_A] in a family with ``incumbent``)
 
 so one network and one planner serve every group; the mask says which coordinates (box
-dims or arms) the task has. Outcomes enter the network standardised per group
+dims or arms) the task has. ``top`` is the highest standardised outcome so far in either
+reward mode and ``incumbent`` the action that gave it: a policy that has to recall where
+its best point was from the sequence model's state alone kept drifting from it (on
+validation fourier D=1 tasks its late steps cost 0.3 per step while the incumbent's
+simple regret was 0.1). Outcomes enter the network standardised per group
 (``(y - outcome_mean) / outcome_std``, statistics of the prior under uniform designs), and
 rewards are computed in those units:
 
@@ -42,15 +47,41 @@ class Features(NamedTuple):
     best: jax.Array  # float32 best standardised outcome so far (0 before any)
     best_found: jax.Array  # float32 1.0 in best_found mode
     mask: jax.Array  # [A] float32 active coordinates
+    top: jax.Array  # float32 highest standardised outcome so far, either mode (0 before any)
+    incumbent: jax.Array  # [A] float32 the action that gave ``top`` (zeros before any)
 
 
-def feature_vector(features: Features, horizon: int) -> jax.Array:
-    return jnp.concatenate(
-        [
-            jnp.stack([features.t / horizon, features.best, features.best_found]),
-            features.mask,
-        ]
-    ).astype(jnp.float32)
+def feature_vector(features: Features, family: TaskFamily) -> jax.Array:
+    parts = [
+        jnp.stack([features.t / family.horizon, features.best, features.best_found]),
+        features.mask,
+    ]
+    if family.incumbent:
+        parts += [features.top[None], features.incumbent]
+    return jnp.concatenate(parts).astype(jnp.float32)
+
+
+def feature_mask(vector: jax.Array, family: TaskFamily) -> jax.Array:
+    """The mask part of feature vectors [..., state_dim]."""
+    return vector[..., STATIC_FEATURES : STATIC_FEATURES + family.action_dim]
+
+
+# Part of the hosted agents' versions: a snapshot of other belief keys must be replayed.
+# f2 added ``top`` and ``incumbent`` to t, best, best_found and mask.
+BELIEF_FEATURES = "f2"
+
+
+def feature_arrays(features: Features) -> dict[str, jax.Array]:
+    """Features as the entries of a belief dict (the hosted agents' snapshots)."""
+    return features._asdict()
+
+
+def features_of(belief: dict, as_array=jnp.asarray) -> Features:
+    """The inverse of ``feature_arrays``; ``as_array=np.asarray`` keeps them on the host."""
+    return Features(
+        as_array(belief["t"], np.int32),
+        *(as_array(belief[name], np.float32) for name in Features._fields[1:]),
+    )
 
 
 def reward_for(features: Features, outcome: jax.Array) -> jax.Array:
@@ -59,9 +90,16 @@ def reward_for(features: Features, outcome: jax.Array) -> jax.Array:
     return jnp.where(features.best_found > 0, improvement, outcome)
 
 
-def advance(features: Features, outcome: jax.Array) -> Features:
+def advance(features: Features, action: jax.Array, outcome: jax.Array) -> Features:
+    """The features after ``outcome`` of the frame action ``action``."""
     best = jnp.where(features.best_found > 0, jnp.maximum(features.best, outcome), 0.0)
-    return features._replace(t=features.t + 1, best=best)
+    higher = (features.t == 0) | (outcome > features.top)
+    return features._replace(
+        t=features.t + 1,
+        best=best,
+        top=jnp.where(higher, outcome, features.top),
+        incumbent=jnp.where(higher, action, features.incumbent),
+    )
 
 
 @dataclass(frozen=True)
@@ -105,10 +143,11 @@ class TaskFamily:
     outcome_kind: OutcomeKind
     groups: tuple[Group, ...]
     reward_modes: tuple[RewardMode, ...] = ("cumulative",)
+    incumbent: bool = False  # the state shows the best outcome so far and its action
 
     @property
     def state_dim(self) -> int:
-        return STATIC_FEATURES + self.action_dim
+        return STATIC_FEATURES + self.action_dim + (1 + self.action_dim) * self.incumbent
 
     def to_json(self) -> dict:
         return {
@@ -118,6 +157,7 @@ class TaskFamily:
             "horizon": self.horizon,
             "outcome_kind": self.outcome_kind,
             "reward_modes": list(self.reward_modes),
+            "incumbent": self.incumbent,
             "groups": [
                 {
                     "prior": g.prior,
@@ -146,6 +186,7 @@ def continuous_family(
     dims: tuple[int, ...] = (1, 2, 3, 4),
     horizon: int = 20,
     reward_modes: tuple[RewardMode, ...] = ("cumulative", "best_found"),
+    incumbent: bool = True,
 ) -> TaskFamily:
     """Box campaigns of 1..D_max parameters, padded to D_max = max(dims)."""
     groups = []
@@ -155,7 +196,7 @@ def continuous_family(
             mean, std = _outcome_statistics(env, jax.random.key(d))
             groups.append(Group(prior, d, env, mean, std))
     return TaskFamily(
-        "continuous", "box", max(dims), horizon, "gaussian", tuple(groups), reward_modes
+        "continuous", "box", max(dims), horizon, "gaussian", tuple(groups), reward_modes, incumbent
     )
 
 
@@ -182,6 +223,7 @@ def family_from_json(data: dict) -> TaskFamily:
         data["outcome_kind"],
         tuple(groups),
         tuple(data["reward_modes"]),
+        data.get("incumbent", False),  # cards written before the incumbent features
     )
 
 
@@ -191,6 +233,8 @@ def initial_features(group: Group, family: TaskFamily, best_found: jax.Array) ->
         jnp.array(0.0, jnp.float32),
         jnp.asarray(best_found, jnp.float32),
         group.mask(family.action_dim),
+        jnp.array(0.0, jnp.float32),
+        jnp.zeros((family.action_dim,), jnp.float32),
     )
 
 

@@ -57,8 +57,8 @@ from agents.training import buffer as replay
 from agents.training.acting import act
 from agents.training.belief_model import BeliefPlanning, HyperState
 from agents.training.tasks import (
-    STATIC_FEATURES,
     TaskFamily,
+    feature_mask,
     feature_vector,
     reward_for,
     standardise,
@@ -232,7 +232,7 @@ class VariBAsED:
             jnp.ones((n,), bool),
             jnp.zeros((n, self.family.action_dim)),
             jnp.zeros((n,)),
-            jax.vmap(lambda f: feature_vector(f, self.family.horizon))(hyper.features),
+            jax.vmap(lambda f: feature_vector(f, self.family))(hyper.features),
             carry,
             Gaussian(jnp.zeros((n, latent)), jnp.zeros((n, latent))),
         )
@@ -329,7 +329,7 @@ class VariBAsED:
             jnp.zeros_like(task_end),
             action_vec,
             outcome,
-            jax.vmap(lambda f: feature_vector(f, self.family.horizon))(absorbed.features),
+            jax.vmap(lambda f: feature_vector(f, self.family))(absorbed.features),
             hyper.carry,
             hyper.belief,
         )
@@ -404,7 +404,7 @@ class VariBAsED:
     # --- loss -------------------------------------------------------------------------
     def _policy_log_prob(self, params, latent, features, action):
         dist = self.net.apply(params, latent, features, method="policy")
-        mask = features[..., STATIC_FEATURES:]
+        mask = feature_mask(features, self.family)
         if self.family.action_kind == "box":
             return box_log_prob(dist, action, mask)
         return categorical_log_prob(dist, mask, action)
@@ -412,8 +412,8 @@ class VariBAsED:
     def _policy_entropy(self, params, latent, features):
         dist = self.net.apply(params, latent, features, method="policy")
         if self.family.action_kind == "box":
-            return jnp.sum(dist.log_std * features[STATIC_FEATURES:])
-        log_p = jax.nn.log_softmax(masked_logits(dist, features[STATIC_FEATURES:]))
+            return jnp.sum(dist.log_std * feature_mask(features, self.family))
+        log_p = jax.nn.log_softmax(masked_logits(dist, feature_mask(features, self.family)))
         return -jnp.sum(jnp.exp(log_p) * log_p)
 
     def _outcome_log_prob(self, dist: Gaussian, outcome):

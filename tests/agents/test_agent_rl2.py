@@ -256,7 +256,7 @@ def test_agent_precision_increment_matches_finite_differences(trained):
     g = agent.group(space)
     u = np.concatenate([
         agent.action_vector(space, x), [(y - g.outcome_mean) / g.outcome_std],
-        np.asarray(feature_vector(hyper.features, agent.family.horizon)),
+        np.asarray(feature_vector(hyper.features, agent.family)),
     ])  # fmt: skip
     readout = jax.jit(agent._readout(agent.params))
     eps, columns = 1e-2, []

@@ -19,6 +19,8 @@ from agents.training.tasks import (
     bandit_family,
     continuous_family,
     family_from_json,
+    feature_mask,
+    feature_vector,
     reward_for,
 )
 from agents.training.train import CHECKPOINTS, _learning_curve, load_state, save_state
@@ -125,15 +127,37 @@ def alg_transitions(rewards, ends, planner):
     return types.SimpleNamespace(reward=rewards, task_end=ends, planner_value=planner)
 
 
+def _fresh_features(best_found: float) -> Features:
+    zero = jnp.array(0.0)
+    return Features(jnp.array(0), zero, jnp.array(best_found), jnp.ones(2), zero, jnp.zeros(2))
+
+
 def test_best_found_reward_telescopes_to_the_best_outcome():
-    features = Features(jnp.array(0), jnp.array(0.0), jnp.array(1.0), jnp.ones(2))
+    features = _fresh_features(1.0)
     total = 0.0
     for y in [-0.5, 0.3, 0.1, 1.2, 0.7]:
         total += float(reward_for(features, jnp.array(y)))
-        features = advance(features, jnp.array(y))
+        features = advance(features, jnp.zeros(2), jnp.array(y))
     assert total == pytest.approx(1.2)
     cumulative = features._replace(best_found=jnp.array(0.0))
     assert float(reward_for(cumulative, jnp.array(-0.5))) == -0.5
+
+
+@pytest.mark.parametrize("best_found", [0.0, 1.0])
+def test_the_incumbent_is_the_action_of_the_highest_outcome_in_either_mode(best_found):
+    features = _fresh_features(best_found)
+    # all negative: the first outcome must be taken although it is below the 0 start
+    for x, y in [(0.1, -0.9), (0.2, -0.4), (0.3, -0.7), (0.4, -0.4)]:
+        features = advance(features, jnp.array([x, 1.0 - x]), jnp.array(y))
+    assert float(features.top) == pytest.approx(-0.4)
+    np.testing.assert_allclose(features.incumbent, [0.2, 0.8])  # ties keep the earlier
+    family = continuous_family(priors=("fourier",), dims=(1, 2), incumbent=True)
+    vector = feature_vector(features._replace(t=jnp.array(4)), family)
+    assert vector.shape == (family.state_dim,)
+    np.testing.assert_allclose(feature_mask(vector, family), [1.0, 1.0])
+    np.testing.assert_allclose(vector[-3:], [-0.4, 0.2, 0.8], rtol=1e-6)
+    without = continuous_family(priors=("fourier",), dims=(1, 2), incumbent=False)
+    assert feature_vector(features, without).shape == (without.state_dim,) == (5,)
 
 
 def test_training_state_round_trip_resumes_identically(bandit_run, tmp_path):
