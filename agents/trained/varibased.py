@@ -6,14 +6,15 @@
 - ``varibased-bandit``: one categorical parameter with 2..k_max (5) arms, binary outcomes.
 
 The belief is the sequence-model carry and everything the planner's state needs, as numpy
-arrays; ``update`` is one jit-compiled sequence-model step. Outcomes enter the network
-standardised with the statistics the model card records for the training prior the agent
-is told to assume (``prior``; for real campaigns, the outcome scale is the caller's to
-match). ``propose`` fantasises pending experiments and earlier batch items with outcomes
-sampled from the agent's own predictive, then plans with belief-SMC; the root estimate's
-most probable atom is proposed in a box, its arm with the most mass among arms. Over a pool
-the atoms are unused candidates drawn by the policy density (repeats within one imagined
-path are allowed).
+arrays. Outcomes enter the network standardised on the campaign's own data
+(``agents.outcome_scale``), so a campaign may report in any units: ``update`` appends the
+observation to the belief's history and replays it with one compiled scan. A card without
+an ``outcome_reference`` (the bandit's binary outcomes) takes outcomes in its prior's units
+instead, and ``update`` is one compiled sequence-model step. ``propose`` fantasises pending
+experiments and earlier batch items with outcomes sampled from the agent's own predictive,
+then plans with belief-SMC; the root estimate's most probable atom is proposed in a box,
+its arm with the most mass among arms. Over a pool the atoms are unused candidates drawn by
+the policy density (repeats within one imagined path are allowed).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from agents import outcome_scale
 from agents.base import (
     Agent,
     Belief,
@@ -145,7 +147,13 @@ class _Trained(Agent):
         self.prior = prior or self.family.groups[0].prior
         self.ood = self.card["ood_statistics"]
         self.planner_default = PlanningBudget(**self.card["planner_default"])
-        self.version = f"{self.card['date']}+{BELIEF_FEATURES}+{'-'.join(self.ood_keys)}"
+        # Without a reference the card's outcomes are taken in the prior's units (binary ones).
+        self.reference = {
+            (r["prior"], r["size"], r["mode"]): r
+            for r in self.card.get("outcome_reference", {}).get("groups", [])
+        }
+        scaling = "+data-scaled" if self.reference else ""
+        self.version = f"{self.card['date']}+{BELIEF_FEATURES}+{'-'.join(self.ood_keys)}{scaling}"
         self._carry_tree = jax.tree.structure(initial_carry(net_config))
         # Parameters bound as constants (as in rl2): the checkpoint's leaves are host arrays,
         # and passing them made every call copy them to the device, half of an update's time.
@@ -156,6 +164,10 @@ class _Trained(Agent):
         self._fantasise = jax.jit(bound(self._fantasise_fn, self.params))
         self._fantasise_all = jax.jit(bound(absorb_live, self._fantasise))
         self._moments = jax.jit(bound(self._moments_fn, self.params))
+        self._starts: dict[tuple[int, str], dict] = {}
+        self._replay = jax.jit(
+            functools.partial(outcome_scale.replay, bound(self._update_fn, self.params))
+        )
 
     # --- frame <-> network --------------------------------------------------------------
     def group(self, space: DesignSpace) -> Group:
@@ -169,9 +181,15 @@ class _Trained(Agent):
         """One frame point [D] or many [N, D] as network actions."""
         return padded_actions(x, self.family.action_dim)
 
-    def standardise(self, space: DesignSpace, y: float) -> float:
+    def outcome_frame(self, space: DesignSpace, belief: Belief) -> tuple[float, float]:
+        """``(shift, scale)``: a raw frame outcome ``y`` is ``(y - shift) / scale`` to the
+        network; from the campaign's outcomes so far where the card has a reference."""
         g = self.group(space)
-        return (float(y) - g.outcome_mean) / g.outcome_std
+        if not self.reference:
+            return g.outcome_mean, g.outcome_std
+        reference = self.reference[(g.prior, g.size, str(belief["reward"]))]
+        history = belief[outcome_scale.HISTORY_KEYS[1]]
+        return outcome_scale.campaign_frame(history, reference, g.outcome_mean, g.outcome_std)
 
     # --- belief <-> hyper-state ---------------------------------------------------------
     def _belief_arrays(self, hyper: HyperState, previous: Gaussian) -> dict:
@@ -201,7 +219,8 @@ class _Trained(Agent):
         hyper = self._initial(self.group(space), best_found)
         belief = jax.device_get(self._belief_arrays(hyper, hyper.belief))
         mode = "best_found" if best_found else "cumulative"
-        return {**belief, **self._empty_ood_memory(), "reward": np.array(mode)}
+        history = outcome_scale.empty_history(self.family.action_dim) if self.reference else {}
+        return {**belief, **self._empty_ood_memory(), **history, "reward": np.array(mode)}
 
     def _synced(self, space: DesignSpace, belief: Belief) -> Belief:
         """Honour a ``reward`` key changed before the first observation (the harness and
@@ -222,14 +241,38 @@ class _Trained(Agent):
         key = jax.random.fold_in(jax.random.key(0), hyper.features.t)
         return -self.planning.predictive_log_prob(params, key, hyper, action_vec, outcome)
 
+    def _state(self, belief: Belief) -> dict:
+        """The arrays the compiled update takes."""
+        kept = ("reward", *self.ood_keys, *outcome_scale.HISTORY_KEYS)
+        return {k: v for k, v in belief.items() if k not in kept}
+
+    def _start(self, space: DesignSpace, belief: Belief) -> dict:
+        """The compiled update's arrays before any observation (what a replay starts from)."""
+        key = (space.frame_dim, str(belief["reward"]))
+        if key not in self._starts:
+            self._starts[key] = self._state(self.init_belief(space, 0, key[1]))
+        return self._starts[key]
+
     def update(self, space: DesignSpace, belief: Belief, x: np.ndarray, y: float) -> Belief:
         belief = self._synced(space, belief)
-        state = {k: v for k, v in belief.items() if k not in ("reward", *self.ood_keys)}
-        outcome = self.outcome_in(space, y)
+        state = self._state(belief)
         action = self.action_vector(space, x)
-        new = jax.device_get(self._update(state, action, outcome))
-        memory = self._ood_memory(belief, state, action, outcome)
-        return {**new, **memory, "reward": belief["reward"]}
+        self.check_outcome(y)
+        if not self.reference:
+            shift, scale = self.outcome_frame(space, belief)
+            outcome = np.float32((float(y) - shift) / scale)
+            new = jax.device_get(self._update(state, action, outcome))
+            memory = self._ood_memory(belief, state, action, outcome)
+            return {**new, **memory, "reward": belief["reward"]}
+        history = outcome_scale.with_observation(belief, action, y)
+        shift, scale = self.outcome_frame(space, {**belief, **history})
+        actions, outcomes, count = outcome_scale.padded_history(*history.values())
+        new = jax.device_get(
+            self._replay(self._start(space, belief), actions, (outcomes - shift) / scale, count)
+        )
+        # The raw outcome: the GP-evidence score standardises its window itself.
+        memory = self._ood_memory(belief, state, action, np.float32(y))
+        return {**new, **memory, **history, "reward": belief["reward"]}
 
     def _empty_ood_memory(self) -> dict[str, np.ndarray]:
         return {"nll": np.zeros((0,), np.float32)}
@@ -241,8 +284,8 @@ class _Trained(Agent):
         recent = np.append(belief["nll"], np.float32(nll))[-self.ood["window"] :]
         return {"nll": recent.astype(np.float32)}
 
-    def outcome_in(self, space: DesignSpace, y: float) -> np.float32:
-        return np.float32(self.standardise(space, y))
+    def check_outcome(self, y: float) -> None:
+        """Refuse an outcome the agent cannot take (a ValueError, before anything changes)."""
 
     # --- propose ------------------------------------------------------------------------
     def _fantasise_fn(self, params, hyper, action_vec, key):
@@ -373,9 +416,9 @@ class _Trained(Agent):
         query = np.asarray(query, np.float32).reshape(-1, space.frame_dim)
         actions = self.action_vector(space, query)
         mean, std = self._moments(hyper, jnp.asarray(actions), jax.random.key(0))
-        group = self.group(space)
-        mean = np.asarray(mean) * group.outcome_std + group.outcome_mean
-        std = np.asarray(std) * group.outcome_std
+        shift, scale = self.outcome_frame(space, belief)
+        mean = np.asarray(mean) * scale + shift
+        std = np.asarray(std) * scale
         current = Gaussian(belief["mean"], belief["log_std"])
         previous = Gaussian(belief["previous_mean"], belief["previous_log_std"])
         step = int(belief["t"])
@@ -437,10 +480,9 @@ class VariBAsEDBanditAgent(_Trained):
             return f"{self.id} was trained for {min(arms)}-{max(arms)} arms"
         return None
 
-    def outcome_in(self, space: DesignSpace, y: float) -> np.float32:
+    def check_outcome(self, y: float) -> None:
         if y not in (0.0, 1.0):
             raise ValueError(f"{self.id} needs binary outcomes (0 or 1 in the frame), got {y}")
-        return np.float32(y)
 
     def frame_point(self, space: DesignSpace, action: np.ndarray) -> np.ndarray:
         return np.eye(space.frame_dim)[int(np.argmax(action[: space.frame_dim]))]
@@ -450,17 +492,22 @@ class VariBAsEDBanditAgent(_Trained):
 
 
 def calibrate(directory: Path = CHECKPOINTS, name: str = "varibased") -> dict:
-    """Recompute the OOD statistics of a shipped card from its checkpoint (what ``basil
-    train`` writes at the end of training), for a score changed since it was trained."""
-    from agents.training.train import HELD_OUT_SEED, ood_statistics
+    """Recompute what ``basil train`` writes into a card at the end of training from its
+    checkpoint (the OOD statistics, and for real-valued outcomes the outcome reference),
+    for a card written before they changed."""
+    from agents.training.train import HELD_OUT_SEED, ood_statistics, outcome_reference
     from agents.training.varibased import VariBAsEDConfig
 
     agent = {a.checkpoint: a for a in (VariBAsEDAgent, VariBAsEDBanditAgent)}[name](directory)
     smc = VariBAsEDConfig(**agent.card["hyperparameters"]).smc()
-    statistics = ood_statistics(agent.planning, smc, agent.params, seed=HELD_OUT_SEED)
+    update = {
+        "ood_statistics": ood_statistics(agent.planning, smc, agent.params, seed=HELD_OUT_SEED)
+    }
+    if agent.family.outcome_kind != "bernoulli":
+        update["outcome_reference"] = outcome_reference(agent.planning, smc, agent.params)
     card_path = checkpoint_paths(name, Path(directory))[1]
-    card_path.write_text(json.dumps(agent.card | {"ood_statistics": statistics}, indent=2) + "\n")
-    return statistics
+    card_path.write_text(json.dumps(agent.card | update, indent=2) + "\n")
+    return update
 
 
 if __name__ == "__main__":

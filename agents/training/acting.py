@@ -63,6 +63,7 @@ class Regret(NamedTuple):
     simple: jax.Array  # [C, T] best value - best noise-free value found so far (raw units)
     cumulative: jax.Array  # [C, T] running sum of instant regrets (raw units)
     reward: jax.Array  # [C] return in the agent's reward units
+    outcome: jax.Array  # [C, T] the standardised outcomes observed
 
 
 def campaign_cells(family: TaskFamily, modes: tuple[str, ...]) -> list[tuple[Group, str]]:
@@ -140,7 +141,7 @@ def held_out_regret(
     rewards = jax.vmap(jax.vmap(reward_for))(acted_on.features, outcomes.T)
     simple = best[:, None] - jax.lax.cummax(values, axis=1)
     cumulative = jnp.cumsum(best[:, None] - values, axis=1)
-    return Regret(simple, cumulative, rewards.sum(axis=0))
+    return Regret(simple, cumulative, rewards.sum(axis=0), outcomes)
 
 
 @functools.partial(jax.jit, static_argnames=("planning", "samples"))

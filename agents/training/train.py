@@ -30,6 +30,7 @@ import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
+from agents import outcome_scale
 from agents.belief import ood
 from agents.networks.model import NetworkConfig, params_from_bytes, params_to_bytes
 from agents.planning.smc import SMCConfig
@@ -310,6 +311,8 @@ def train(
     }
     if family.outcome_kind == "bernoulli":
         card["belief_gap"] = belief_gap(alg, best.params)
+    else:
+        card["outcome_reference"] = outcome_reference(alg.planning, alg.config.smc(), best.params)
     (out_dir / f"{agent}.json").write_text(json.dumps(card, indent=2) + "\n")
     console.print(f"wrote {checkpoint} ({checkpoint.stat().st_size / 1e6:.2f} MB), {wall:.0f} s")
     return checkpoint
@@ -353,6 +356,26 @@ def belief_gap(alg: VariBAsED, params, tasks: int = 64, seed: int = HELD_OUT_SEE
             for g, v in zip(alg.family.groups, gap.mean(axis=1), strict=True)
         },
     }
+
+
+def outcome_reference(
+    planning: BeliefPlanning, smc: SMCConfig, params, tasks: int = 64, seed: int = HELD_OUT_SEED
+) -> dict:
+    """What the hosted agent standardises a campaign's outcomes to (``agents.outcome_scale``):
+    per group and reward mode, the running mean and spread of its own standardised outcomes
+    on held-out campaigns, acting as it is hosted."""
+    modes = planning.family.reward_modes
+    task_keys = jax.random.split(jax.random.key(seed + 104_729), tasks)
+    regret = held_out_regret(
+        planning, smc, params, task_keys, jax.random.key(seed + 1), modes=modes
+    )
+    outcomes = np.asarray(regret.outcome)
+    groups = [
+        {"prior": group.prior, "size": group.size, "mode": mode}
+        | outcome_scale.reference_statistics(outcomes[c * tasks : (c + 1) * tasks])
+        for c, (group, mode) in enumerate(campaign_cells(planning.family, modes))
+    ]
+    return {"groups": groups, "tasks": tasks, "seed": seed}
 
 
 def ood_statistics(

@@ -6,10 +6,11 @@ import pytest
 from agents.belief import ood
 
 
-def assert_ring_score_matches_trace(agent, space, seed: int = 4) -> None:
+def assert_ring_score_matches_trace(agent, space, seed: int = 4, raw_ring: bool = False) -> None:
     """After one observation more than the ring holds (the oldest overwritten), the ring
-    holds the last ``window`` outcomes and the score equals what ``ood.trace_scores`` gives
-    the same campaign in order."""
+    holds the last ``window`` outcomes (as reported where ``raw_ring``, else standardised
+    with the prior's statistics) and the score equals what ``ood.trace_scores`` gives the
+    same campaign in order."""
     window = agent.ood["window"]
     g = agent.group(space)
     belief = agent.init_belief(space, seed=0)
@@ -18,7 +19,7 @@ def assert_ring_score_matches_trace(agent, space, seed: int = 4) -> None:
     for _ in range(window + 1):
         x, y = rng.uniform(size=space.frame_dim), float(rng.normal())
         actions.append(agent.action_vector(space, x))
-        outcomes.append((y - g.outcome_mean) / g.outcome_std)
+        outcomes.append(y if raw_ring else (y - g.outcome_mean) / g.outcome_std)
         belief = agent.update(space, belief, x, y)
     recent = np.asarray(outcomes[-window:], np.float32)
     np.testing.assert_allclose(np.sort(belief["recent_y"]), np.sort(recent), rtol=1e-6)

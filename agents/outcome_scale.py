@@ -1,0 +1,98 @@
+"""A campaign's outcomes in the trained network's units, whatever units the lab reports in.
+
+The networks were trained on outcomes standardised with their prior's statistics, but a
+campaign's outcomes come in its own units (a yield in percent, a time in seconds): fed
+through the prior's statistics, a campaign reported ``30 y + 40`` left varibased no better
+than random (validation fourier D=2: cumulative regret 21.0 against 11.4), while the GP
+agents, which standardise on their data, were unchanged. So the hosted agents standardise
+on the campaign's data too, with an affine map ``z = (y - shift) / scale`` that is the same
+for every affine change of units (``a y + b``, ``a > 0``):
+
+- after ``n >= 2`` outcomes with mean ``m`` and spread ``s``, the outcomes are given the
+  mean and spread that the agent's own first ``n`` outcomes had on in-prior campaigns (the
+  model card's ``outcome_reference``; an agent's outcomes are no sample of the prior under
+  uniform designs, it seeks the high ones): ``scale = s / ref_std[n]``, ``shift = m -
+  scale ref_mean[n]``;
+- one outcome fixes the shift only, and none fixes nothing: the prior's statistics fill in.
+
+A new outcome moves the map of the earlier ones, so the belief is recomputed from the
+campaign's whole history with one compiled scan (``replay``), padded to a power of two.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+HISTORY_KEYS = ("history_x", "history_y")  # frame actions [n, A] and raw frame outcomes [n]
+SHORTEST_REPLAY = 8  # replays compile for 8, 16, 32, ... observations
+
+
+def reference_statistics(outcomes: np.ndarray) -> dict[str, list[float]]:
+    """Mean over campaigns [C, T] of the running mean and running spread (ddof 1) of the
+    first ``n`` standardised outcomes, for n = 1..T (the spread of one outcome is 1)."""
+    outcomes = np.asarray(outcomes, float)
+    steps = outcomes.shape[1]
+    mean = [outcomes[:, :n].mean(axis=1).mean() for n in range(1, steps + 1)]
+    std = [1.0] + [outcomes[:, :n].std(axis=1, ddof=1).mean() for n in range(2, steps + 1)]
+    return {"mean": [round(float(v), 5) for v in mean], "std": [round(float(v), 5) for v in std]}
+
+
+def campaign_frame(
+    outcomes: np.ndarray, reference: dict[str, list[float]], prior_mean: float, prior_std: float
+) -> tuple[float, float]:
+    """``(shift, scale)`` that map the campaign's raw frame outcomes into network units."""
+    outcomes = np.asarray(outcomes, float)
+    n = len(outcomes)
+    if n == 0:
+        return prior_mean, prior_std
+    at = min(n, len(reference["mean"])) - 1
+    spread = outcomes.std(ddof=1) if n > 1 else 0.0
+    scale = spread / reference["std"][at] if spread > 0 else prior_std
+    return float(outcomes.mean() - scale * reference["mean"][at]), float(scale)
+
+
+def with_observation(belief: dict, action: np.ndarray, outcome: float) -> dict[str, np.ndarray]:
+    """The history keys with one more observation (raw frame outcome) appended."""
+    actions, outcomes = (np.asarray(belief[k], np.float32) for k in HISTORY_KEYS)
+    actions = np.concatenate([actions, np.asarray(action, np.float32)[None]])
+    outcomes = np.append(outcomes, np.float32(outcome))
+    return dict(zip(HISTORY_KEYS, (actions, outcomes), strict=True))
+
+
+def empty_history(action_dim: int) -> dict[str, np.ndarray]:
+    empty = (np.zeros((0, action_dim), np.float32), np.zeros((0,), np.float32))
+    return dict(zip(HISTORY_KEYS, empty, strict=True))
+
+
+def padded_history(actions: np.ndarray, outcomes: np.ndarray) -> tuple[np.ndarray, ...]:
+    """History padded with zeros to a power of two (at least ``SHORTEST_REPLAY``)."""
+    n = len(outcomes)
+    length = max(SHORTEST_REPLAY, 1 << max(n - 1, 0).bit_length())
+    padded_actions = np.zeros((length, actions.shape[1]), np.float32)
+    padded_actions[:n] = actions
+    padded_outcomes = np.zeros((length,), np.float32)
+    padded_outcomes[:n] = outcomes
+    return padded_actions, padded_outcomes, np.int32(n)
+
+
+def replay(
+    step: Callable[[Any, jax.Array, jax.Array], Any],
+    initial: Any,
+    actions: jax.Array,
+    outcomes: jax.Array,
+    count: jax.Array,
+) -> Any:
+    """``step`` folded over the first ``count`` of the padded observations (traceable)."""
+
+    def body(state, observation):
+        index, action, outcome = observation
+        new = step(state, action, outcome)
+        return jax.tree.map(lambda n, o: jnp.where(index < count, n, o), new, state), None
+
+    indices = jnp.arange(outcomes.shape[0])
+    return jax.lax.scan(body, initial, (indices, actions, outcomes))[0]
