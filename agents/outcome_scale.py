@@ -4,9 +4,11 @@ The networks were trained on outcomes standardised with their prior's statistics
 campaign's outcomes come in its own units (a yield in percent, a time in seconds): fed
 through the prior's statistics, a campaign reported ``30 y + 40`` left varibased no better
 than random (validation fourier D=2: cumulative regret 21.0 against 11.4), while the GP
-agents, which standardise on their data, were unchanged. So the hosted agents standardise
-on the campaign's data too, with an affine map ``z = (y - shift) / scale`` that is the same
-for every affine change of units (``a y + b``, ``a > 0``):
+agents, which standardise on their data, were unchanged. So a hosted agent whose model card
+has an ``outcome_reference`` (the shipped ``varibased``; see ``agents.trained.rl2`` for why
+the shipped ``rl2`` has none) standardises on the campaign's data too, with an affine map
+``z = (y - shift) / scale`` that is the same for every affine change of units (``a y + b``,
+``a > 0``):
 
 - after ``n >= 2`` outcomes with mean ``m`` and spread ``s``, the outcomes are given the
   mean and spread that the agent's own first ``n`` outcomes had on in-prior campaigns (the
@@ -21,6 +23,7 @@ campaign's whole history with one compiled scan (``replay``), padded to a power 
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import Any
 
@@ -40,6 +43,18 @@ def reference_statistics(outcomes: np.ndarray) -> dict[str, list[float]]:
     mean = [outcomes[:, :n].mean(axis=1).mean() for n in range(1, steps + 1)]
     std = [1.0] + [outcomes[:, :n].std(axis=1, ddof=1).mean() for n in range(2, steps + 1)]
     return {"mean": [round(float(v), 5) for v in mean], "std": [round(float(v), 5) for v in std]}
+
+
+def reference_table(outcomes: np.ndarray, cells: list[tuple[str, int, str]]) -> list[dict]:
+    """``reference_statistics`` of campaigns [C, T] per (prior, size, reward mode) of
+    ``cells`` (one per campaign), as a model card's ``outcome_reference`` groups."""
+    outcomes = np.asarray(outcomes)
+    table = []
+    for cell in dict.fromkeys(cells):
+        rows = outcomes[[c == cell for c in cells]]
+        table.append(dict(zip(("prior", "size", "mode"), cell, strict=True)))
+        table[-1] |= reference_statistics(rows) | {"campaigns": len(rows)}
+    return table
 
 
 def campaign_frame(
@@ -96,3 +111,52 @@ def replay(
 
     indices = jnp.arange(outcomes.shape[0])
     return jax.lax.scan(body, initial, (indices, actions, outcomes))[0]
+
+
+class CampaignScaling:
+    """A hosted agent's outcome frame: on the campaign's data where its model card has an
+    ``outcome_reference``, else in the prior's units (``enabled`` is False).
+
+    ``step(arrays, action, outcome)`` is the agent's compiled-update function (parameters
+    bound) and ``start(space, mode)`` the arrays it starts a campaign from."""
+
+    def __init__(self, card: dict, step: Callable, start: Callable[[Any, str], dict]):
+        groups = card.get("outcome_reference", {}).get("groups", [])
+        self.table = {(r["prior"], r["size"], r["mode"]): r for r in groups}
+        self.enabled = bool(self.table)
+        self._replay = jax.jit(functools.partial(replay, step))
+        self._start = start
+        self._starts: dict[tuple[int, str], dict] = {}
+
+    @property
+    def version_tag(self) -> str:
+        """Part of the agent's version: a belief with a history is another layout."""
+        return "+data-scaled" if self.enabled else ""
+
+    def empty_history(self, action_dim: int) -> dict[str, np.ndarray]:
+        return empty_history(action_dim) if self.enabled else {}
+
+    def frame(self, group: Any, belief: dict) -> tuple[float, float]:
+        """``(shift, scale)`` of a campaign belief of training group ``group`` (its prior,
+        size and outcome statistics): a raw frame outcome ``y`` is ``(y - shift) / scale``
+        to the network."""
+        if not self.enabled:
+            return group.outcome_mean, group.outcome_std
+        reference = self.table[(group.prior, group.size, str(belief["reward"]))]
+        return campaign_frame(
+            belief[HISTORY_KEYS[1]], reference, group.outcome_mean, group.outcome_std
+        )
+
+    def replayed(
+        self, space: Any, group: Any, belief: dict, mode: str, action: np.ndarray, y: float
+    ) -> tuple[dict, dict[str, np.ndarray]]:
+        """The agent's arrays after the campaign's history and one more observation,
+        replayed from the start in the new frame; and the new history."""
+        history = with_observation(belief, action, y)
+        shift, scale = self.frame(group, {**belief, **history, "reward": mode})
+        actions, outcomes, count = padded_history(*history.values())
+        key = (space.frame_dim, mode)
+        if key not in self._starts:
+            self._starts[key] = self._start(space, mode)
+        new = self._replay(self._starts[key], actions, (outcomes - shift) / scale, count)
+        return jax.device_get(new), history

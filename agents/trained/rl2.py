@@ -18,8 +18,13 @@
   samples of the VRNN belief); OOD score = the GP-evidence surprise of the recent
   observations (``agents.belief.ood``; its in-prior statistics are in the model card).
 
-Outcomes enter the network standardised with the training statistics of the group (prior, D)
-the agent is told to assume (``prior``), as for ``varibased``.
+Outcomes enter the network standardised with the statistics of the group (prior, D) the
+agent is told to assume (``prior``). A card with an ``outcome_reference`` standardises on the
+campaign's own data instead, as ``varibased`` does (``agents.outcome_scale``: ``update``
+replays the history, sequence model and Laplace precision, in one compiled scan). The
+shipped card has none: on validation tasks in the prior's own units (seed 555, 64 tasks,
+cumulative mode) that cost the shipped policy 1.4 to 6.2 more cumulative regret per cell,
+near a random search's, while ``varibased`` lost 1 to 3.
 """
 
 from __future__ import annotations
@@ -34,6 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
+from agents import outcome_scale
 from agents.base import (
     Agent,
     Belief,
@@ -120,8 +126,14 @@ class RL2Agent(Agent):
         self.ood = self.card.get("ood_statistics")  # None until ``calibrate`` has run
         if self.ood is not None and self.ood.get("score") != "gp-evidence":
             self.ood = None  # statistics of an older score would misread this one
+        self.scaling = outcome_scale.CampaignScaling(
+            self.card,
+            partial(self._update_belief_fn, self.params),
+            lambda space, mode: self._arrays(space, self.init_belief(space, 0, mode)),
+        )
         # The belief layout is part of the version: a snapshot of another layout is replayed.
-        self.version = f"{self.card['date']}+{BELIEF_LAYOUT}+{BELIEF_FEATURES}"
+        tag = self.scaling.version_tag
+        self.version = f"{self.card['date']}+{BELIEF_LAYOUT}+{BELIEF_FEATURES}{tag}"
         self.variant, self.window, self.prior_precision = (
             laplace_variant,
             laplace_window,
@@ -222,7 +234,9 @@ class RL2Agent(Agent):
         best_found = float(reward == "best_found" and "best_found" in self.family.reward_modes)
         belief = jax.device_get(self._initial(self.group(space), jnp.float32(best_found)))
         ring = ood.empty_ring(self.family.action_dim, self.ood_window)
-        return {**belief, **ring, "reward": np.array("best_found" if best_found else "cumulative")}
+        history = self.scaling.empty_history(self.family.action_dim)
+        mode = np.array("best_found" if best_found else "cumulative")
+        return {**belief, **ring, **history, "reward": mode}
 
     def hyper_state(self, space: DesignSpace, belief: Belief) -> HyperState:
         """The planner's hyper-state of a campaign belief."""
@@ -234,7 +248,13 @@ class RL2Agent(Agent):
         mode = requested_reward_mode(belief, self.family.reward_modes)
         if mode is not None:
             belief = self.init_belief(space, 0, mode)
-        return {k: v for k, v in belief.items() if k not in ("reward", *ood.RING_KEYS)}
+        kept = ("reward", *ood.RING_KEYS, *outcome_scale.HISTORY_KEYS)
+        return {k: v for k, v in belief.items() if k not in kept}
+
+    def outcome_frame(self, space: DesignSpace, belief: Belief) -> tuple[float, float]:
+        """``(shift, scale)``: a raw frame outcome ``y`` is ``(y - shift) / scale`` to the
+        network (``agents.outcome_scale``)."""
+        return self.scaling.frame(self.group(space), belief)
 
     # --- update -------------------------------------------------------------------------
     def _absorb_fn(self, params, hyper: HyperState, lap, action_vec, outcome):
@@ -252,14 +272,19 @@ class RL2Agent(Agent):
         return self._pack(RL2State(hyper, lap, previous))
 
     def update(self, space: DesignSpace, belief: Belief, x: np.ndarray, y: float) -> Belief:
-        g = self.group(space)
-        outcome = np.float32((float(y) - g.outcome_mean) / g.outcome_std)
         arrays = self._arrays(space, belief)
         action = self.action_vector(space, x)
+        mode = "best_found" if arrays["best_found"] else "cumulative"
+        if self.scaling.enabled:
+            new, history = self.scaling.replayed(space, self.group(space), belief, mode, action, y)
+            # The raw outcome: the GP-evidence score standardises its window itself.
+            ring = ood.remember(belief, int(arrays["t"]), action, np.float32(y))
+            return {**new, **ring, **history, "reward": np.array(mode)}
+        shift, scale = self.outcome_frame(space, belief)
+        outcome = np.float32((float(y) - shift) / scale)
         new = jax.device_get(self._update(arrays, action, outcome))
         ring = ood.remember(belief, int(arrays["t"]), action, outcome)
-        reward = "best_found" if new["best_found"] else "cumulative"
-        return {**new, **ring, "reward": np.array(reward)}
+        return {**new, **ring, "reward": np.array(mode)}
 
     # --- propose ------------------------------------------------------------------------
     def _act_fn(self, params, hyper: HyperState, key):
@@ -338,15 +363,15 @@ class RL2Agent(Agent):
                 self._arrays(space, belief), self.action_vector(space, query), jax.random.key(0)
             )
         )
-        g = self.group(space)
+        shift, scale = self.outcome_frame(space, belief)
         step = int(belief["t"])
         return BeliefSummary(
             step=step,
             entropy=float(entropy),
             consecutive_kl=float(kl) if step else 0.0,
             ood_score=self.ood_score(belief),
-            mean=(mean * g.outcome_std + g.outcome_mean).astype(float),
-            std=(std * g.outcome_std).astype(float),
+            mean=(mean * scale + shift).astype(float),
+            std=(std * scale).astype(float),
         )
 
     def ood_score(self, belief: Belief) -> float:
@@ -408,8 +433,30 @@ def trace_campaigns(
     return CampaignTrace(entropy.T, kl.T, regret, vrnn_entropy.T, vrnn_kl.T, traj.action, outcome)
 
 
-def calibrate(checkpoint: Path = CHECKPOINT, per_group: int = 32, seed: int = 20_000) -> dict:
-    """Write the OOD statistics of in-prior held-out campaigns into the model card."""
+def outcome_reference(agent: RL2Agent, per_group: int = 128, seed: int = 20_001) -> dict:
+    """The outcome reference of ``agents.outcome_scale``: the policy's own standardised
+    outcomes on held-out campaigns (reward modes drawn at random, as in training)."""
+    from agents.training.rl2 import held_out_campaigns
+
+    held_out = held_out_campaigns(agent.family, seed, per_group)
+    run = jax.jit(rollout, static_argnums=(0, 1))
+    traj = run(agent.config, agent.family, agent.params, jax.random.key(seed), held_out.campaigns)
+    best_found = np.asarray(held_out.campaigns.best_found)
+    cells = [
+        (g.prior, g.size, "best_found" if best_found[i * per_group + j] else "cumulative")
+        for i, g in enumerate(agent.family.groups)
+        for j in range(per_group)
+    ]
+    outcome = np.asarray(traj.outcome).reshape(traj.reward.shape)
+    groups = outcome_scale.reference_table(outcome, cells)
+    return {"groups": groups, "tasks": per_group, "seed": seed}
+
+
+def calibrate(
+    checkpoint: Path = CHECKPOINT, per_group: int = 32, seed: int = 20_000, data_scaled=False
+) -> dict:
+    """Write the OOD statistics of in-prior held-out campaigns into the model card, and where
+    ``data_scaled`` the outcome reference (from four times as many campaigns)."""
     from agents.training.rl2 import held_out_campaigns
 
     agent = RL2Agent(checkpoint)
@@ -423,6 +470,8 @@ def calibrate(checkpoint: Path = CHECKPOINT, per_group: int = 32, seed: int = 20
     card_path = Path(checkpoint).with_suffix(".json")
     card = json.loads(card_path.read_text())
     card["ood_statistics"] = statistics
+    if data_scaled:
+        card["outcome_reference"] = outcome_reference(agent, 4 * per_group)
     card_path.write_text(json.dumps(card, indent=2) + "\n")
     return statistics
 

@@ -147,13 +147,13 @@ class _Trained(Agent):
         self.prior = prior or self.family.groups[0].prior
         self.ood = self.card["ood_statistics"]
         self.planner_default = PlanningBudget(**self.card["planner_default"])
-        # Without a reference the card's outcomes are taken in the prior's units (binary ones).
-        self.reference = {
-            (r["prior"], r["size"], r["mode"]): r
-            for r in self.card.get("outcome_reference", {}).get("groups", [])
-        }
-        scaling = "+data-scaled" if self.reference else ""
-        self.version = f"{self.card['date']}+{BELIEF_FEATURES}+{'-'.join(self.ood_keys)}{scaling}"
+        self.scaling = outcome_scale.CampaignScaling(
+            self.card,
+            functools.partial(self._update_fn, self.params),
+            lambda space, mode: self._state(self.init_belief(space, 0, mode)),
+        )
+        tag = self.scaling.version_tag
+        self.version = f"{self.card['date']}+{BELIEF_FEATURES}+{'-'.join(self.ood_keys)}{tag}"
         self._carry_tree = jax.tree.structure(initial_carry(net_config))
         # Parameters bound as constants (as in rl2): the checkpoint's leaves are host arrays,
         # and passing them made every call copy them to the device, half of an update's time.
@@ -164,10 +164,6 @@ class _Trained(Agent):
         self._fantasise = jax.jit(bound(self._fantasise_fn, self.params))
         self._fantasise_all = jax.jit(bound(absorb_live, self._fantasise))
         self._moments = jax.jit(bound(self._moments_fn, self.params))
-        self._starts: dict[tuple[int, str], dict] = {}
-        self._replay = jax.jit(
-            functools.partial(outcome_scale.replay, bound(self._update_fn, self.params))
-        )
 
     # --- frame <-> network --------------------------------------------------------------
     def group(self, space: DesignSpace) -> Group:
@@ -184,12 +180,7 @@ class _Trained(Agent):
     def outcome_frame(self, space: DesignSpace, belief: Belief) -> tuple[float, float]:
         """``(shift, scale)``: a raw frame outcome ``y`` is ``(y - shift) / scale`` to the
         network; from the campaign's outcomes so far where the card has a reference."""
-        g = self.group(space)
-        if not self.reference:
-            return g.outcome_mean, g.outcome_std
-        reference = self.reference[(g.prior, g.size, str(belief["reward"]))]
-        history = belief[outcome_scale.HISTORY_KEYS[1]]
-        return outcome_scale.campaign_frame(history, reference, g.outcome_mean, g.outcome_std)
+        return self.scaling.frame(self.group(space), belief)
 
     # --- belief <-> hyper-state ---------------------------------------------------------
     def _belief_arrays(self, hyper: HyperState, previous: Gaussian) -> dict:
@@ -219,7 +210,7 @@ class _Trained(Agent):
         hyper = self._initial(self.group(space), best_found)
         belief = jax.device_get(self._belief_arrays(hyper, hyper.belief))
         mode = "best_found" if best_found else "cumulative"
-        history = outcome_scale.empty_history(self.family.action_dim) if self.reference else {}
+        history = self.scaling.empty_history(self.family.action_dim)
         return {**belief, **self._empty_ood_memory(), **history, "reward": np.array(mode)}
 
     def _synced(self, space: DesignSpace, belief: Belief) -> Belief:
@@ -246,30 +237,19 @@ class _Trained(Agent):
         kept = ("reward", *self.ood_keys, *outcome_scale.HISTORY_KEYS)
         return {k: v for k, v in belief.items() if k not in kept}
 
-    def _start(self, space: DesignSpace, belief: Belief) -> dict:
-        """The compiled update's arrays before any observation (what a replay starts from)."""
-        key = (space.frame_dim, str(belief["reward"]))
-        if key not in self._starts:
-            self._starts[key] = self._state(self.init_belief(space, 0, key[1]))
-        return self._starts[key]
-
     def update(self, space: DesignSpace, belief: Belief, x: np.ndarray, y: float) -> Belief:
         belief = self._synced(space, belief)
         state = self._state(belief)
         action = self.action_vector(space, x)
         self.check_outcome(y)
-        if not self.reference:
+        if not self.scaling.enabled:
             shift, scale = self.outcome_frame(space, belief)
             outcome = np.float32((float(y) - shift) / scale)
             new = jax.device_get(self._update(state, action, outcome))
             memory = self._ood_memory(belief, state, action, outcome)
             return {**new, **memory, "reward": belief["reward"]}
-        history = outcome_scale.with_observation(belief, action, y)
-        shift, scale = self.outcome_frame(space, {**belief, **history})
-        actions, outcomes, count = outcome_scale.padded_history(*history.values())
-        new = jax.device_get(
-            self._replay(self._start(space, belief), actions, (outcomes - shift) / scale, count)
-        )
+        mode = str(belief["reward"])
+        new, history = self.scaling.replayed(space, self.group(space), belief, mode, action, y)
         # The raw outcome: the GP-evidence score standardises its window itself.
         memory = self._ood_memory(belief, state, action, np.float32(y))
         return {**new, **memory, **history, "reward": belief["reward"]}

@@ -369,12 +369,12 @@ def outcome_reference(
     regret = held_out_regret(
         planning, smc, params, task_keys, jax.random.key(seed + 1), modes=modes
     )
-    outcomes = np.asarray(regret.outcome)
-    groups = [
-        {"prior": group.prior, "size": group.size, "mode": mode}
-        | outcome_scale.reference_statistics(outcomes[c * tasks : (c + 1) * tasks])
-        for c, (group, mode) in enumerate(campaign_cells(planning.family, modes))
+    cells = [
+        (group.prior, group.size, mode)
+        for group, mode in campaign_cells(planning.family, modes)
+        for _ in range(tasks)
     ]
+    groups = outcome_scale.reference_table(np.asarray(regret.outcome), cells)
     return {"groups": groups, "tasks": tasks, "seed": seed}
 
 

@@ -13,6 +13,7 @@ from agents.training import rl2
 from agents.training.ppo import PPOConfig, generalized_advantages, ppo_losses
 from agents.training.tasks import feature_vector
 from tests.agents.ood_checks import assert_ring_score_matches_trace
+from tests.agents.scale_checks import assert_units_do_not_matter
 
 TINY = rl2.RL2Config(
     priors=("fourier",),
@@ -107,7 +108,7 @@ def trained(tmp_path_factory):
         checkpoint=path,
         progress=False,
     )
-    calibrate(path, per_group=4)
+    calibrate(path, per_group=4, data_scaled=True)
     return path, checkpoint, card
 
 
@@ -211,7 +212,11 @@ def test_hosted_agent_replay_rebuilds_the_identical_belief(trained):
 def test_hosted_agent_ood_score_is_the_calibrated_surprise_of_its_recent_observations(trained):
     agent = RL2Agent(trained[0])
     assert agent.ood["score"] == "gp-evidence" and agent.ood["campaigns"] == 4 * 2
-    assert_ring_score_matches_trace(agent, _space(1))
+    assert_ring_score_matches_trace(agent, _space(1), raw_ring=True)
+
+
+def test_hosted_agent_takes_outcomes_in_any_units(trained):
+    assert_units_do_not_matter(RL2Agent(trained[0]), PlanningBudget())
 
 
 def test_hosted_agent_pool_proposals_are_distinct_and_unused(trained):
@@ -248,14 +253,17 @@ def test_agent_precision_increment_matches_finite_differences(trained):
     """The Markov update adds J J^T, J = d z / d phi of the real network at phi_t."""
     agent = RL2Agent(trained[0])
     space = _space(1)
-    before = agent.update(space, agent.init_belief(space, 0), np.array([0.3]), 0.2)
-    x, y = np.array([0.8]), -0.4
-    after = agent.update(space, before, x, y)
+    first, (x, y) = (np.array([0.3]), 0.2), (np.array([0.8]), -0.4)
+    after = agent.update(space, agent.update(space, agent.init_belief(space, 0), *first), x, y)
+    # The second outcome re-standardises the first: the belief before it, in that frame.
+    shift, scale = agent.outcome_frame(space, after)
+    start = agent._arrays(space, agent.init_belief(space, 0))
+    z_first = np.float32((first[1] - shift) / scale)
+    before = jax.device_get(agent._update(start, agent.action_vector(space, first[0]), z_first))
     hyper = agent.hyper_state(space, after)
     phi = np.asarray(agent._codec.to_phi(hyper.carry), np.float64)
-    g = agent.group(space)
     u = np.concatenate([
-        agent.action_vector(space, x), [(y - g.outcome_mean) / g.outcome_std],
+        agent.action_vector(space, x), [(y - shift) / scale],
         np.asarray(feature_vector(hyper.features, agent.family)),
     ])  # fmt: skip
     readout = jax.jit(agent._readout(agent.params))

@@ -10,6 +10,7 @@ from agents.space import DesignSpace
 from agents.trained.varibased import VariBAsEDAgent, VariBAsEDBanditAgent, available
 from simulators import fourier
 from tests.agents.ood_checks import assert_ring_score_matches_trace
+from tests.agents.scale_checks import assert_units_do_not_matter
 
 SMALL = PlanningBudget(particles=8, depth=2)
 
@@ -189,32 +190,8 @@ def test_pending_experiments_are_fantasised_in_one_scan_as_one_by_one(continuous
         np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-6)
 
 
+
 def test_a_campaign_in_other_units_gets_the_same_proposals_and_its_own_units_back(
     continuous_agent,
 ):
-    """Outcomes reported as ``30 y + 40`` leave the belief and every proposal unchanged,
-    and the predictive comes back in the campaign's units."""
-    agent = continuous_agent
-    space = DesignSpace.build(
-        [{"name": f"x{i}", "type": "continuous", "low": 0, "high": 1} for i in range(2)]
-    )
-    task = fourier.Fourier(dims=2).sample_task(jax.random.key(8))
-    query = np.array([[0.2, 0.7], [0.9, 0.1]])
-    beliefs = {1.0: agent.init_belief(space, seed=0), 30.0: agent.init_belief(space, seed=0)}
-    for step in range(6):
-        key = jax.random.key(step)
-        points = {
-            a: agent.propose(space, b, np.zeros((0, 2)), 1, SMALL, key).points
-            for a, b in beliefs.items()
-        }
-        np.testing.assert_allclose(points[30.0], points[1.0], atol=1e-6)
-        y = float(fourier.value(task, jax.numpy.asarray(points[1.0][0])))
-        beliefs = {
-            a: agent.update(space, b, points[1.0][0], a * y + 40 * (a != 1))
-            for a, b in beliefs.items()
-        }
-    np.testing.assert_allclose(beliefs[30.0]["mean"], beliefs[1.0]["mean"], rtol=1e-4, atol=1e-5)
-    plain, scaled = (agent.summarize(space, beliefs[a], query) for a in (1.0, 30.0))
-    np.testing.assert_allclose(scaled.mean, 30 * plain.mean + 40, rtol=1e-4)
-    np.testing.assert_allclose(scaled.std, 30 * plain.std, rtol=1e-4)
-    assert scaled.ood_score == pytest.approx(plain.ood_score, rel=1e-4, abs=1e-4)
+    assert_units_do_not_matter(continuous_agent, SMALL)
