@@ -18,12 +18,11 @@ the shipped ``rl2`` has none) standardises on the campaign's data too, with an a
 - one outcome fixes the shift only, and none fixes nothing: the prior's statistics fill in.
 
 A new outcome moves the map of the earlier ones, so the belief is recomputed from the
-campaign's whole history with one compiled scan (``replay``), padded to a power of two.
+campaign's whole history in one compiled call, padded to a power of two.
 """
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Callable
 from typing import Any
 
@@ -85,46 +84,45 @@ def empty_history(action_dim: int) -> dict[str, np.ndarray]:
 
 
 def padded_history(actions: np.ndarray, outcomes: np.ndarray) -> tuple[np.ndarray, ...]:
-    """History padded with zeros to a power of two (at least ``SHORTEST_REPLAY``)."""
+    """History left-padded with zeros to a power of two (at least ``SHORTEST_REPLAY``)."""
     n = len(outcomes)
     length = max(SHORTEST_REPLAY, 1 << max(n - 1, 0).bit_length())
     padded_actions = np.zeros((length, actions.shape[1]), np.float32)
-    padded_actions[:n] = actions
+    padded_actions[length - n :] = actions
     padded_outcomes = np.zeros((length,), np.float32)
-    padded_outcomes[:n] = outcomes
+    padded_outcomes[length - n :] = outcomes
     return padded_actions, padded_outcomes, np.int32(n)
 
 
-def replay(
-    step: Callable[[Any, jax.Array, jax.Array], Any],
-    initial: Any,
-    actions: jax.Array,
-    outcomes: jax.Array,
-    count: jax.Array,
-) -> Any:
-    """``step`` folded over the first ``count`` of the padded observations (traceable)."""
+def stepwise(step: Callable[[Any, jax.Array, jax.Array], Any]) -> Callable:
+    """A replay that folds ``step(state, action, outcome)`` over the last ``count`` of the
+    left-padded observations, one after another (traceable)."""
 
-    def body(state, observation):
-        index, action, outcome = observation
-        new = step(state, action, outcome)
-        return jax.tree.map(lambda n, o: jnp.where(index < count, n, o), new, state), None
+    def replay(state, actions: jax.Array, outcomes: jax.Array, count: jax.Array):
+        def body(state, observation):
+            real, action, outcome = observation
+            new = step(state, action, outcome)
+            return jax.tree.map(lambda n, o: jnp.where(real, n, o), new, state), None
 
-    indices = jnp.arange(outcomes.shape[0])
-    return jax.lax.scan(body, initial, (indices, actions, outcomes))[0]
+        real = jnp.arange(outcomes.shape[0]) >= outcomes.shape[0] - count
+        return jax.lax.scan(body, state, (real, actions, outcomes))[0]
+
+    return replay
 
 
 class CampaignScaling:
     """A hosted agent's outcome frame: on the campaign's data where its model card has an
     ``outcome_reference``, else in the prior's units (``enabled`` is False).
 
-    ``step(arrays, action, outcome)`` is the agent's compiled-update function (parameters
-    bound) and ``start(space, mode)`` the arrays it starts a campaign from."""
+    ``replay(start, actions, outcomes, count)`` gives the agent's arrays after the last
+    ``count`` of the left-padded observations from ``start`` (traceable; ``stepwise`` makes
+    one of an update step), and ``start(space, mode)`` the arrays a campaign starts from."""
 
-    def __init__(self, card: dict, step: Callable, start: Callable[[Any, str], dict]):
+    def __init__(self, card: dict, replay: Callable, start: Callable[[Any, str], dict]):
         groups = card.get("outcome_reference", {}).get("groups", [])
         self.table = {(r["prior"], r["size"], r["mode"]): r for r in groups}
         self.enabled = bool(self.table)
-        self._replay = jax.jit(functools.partial(replay, step))
+        self._replay = jax.jit(replay)
         self._start = start
         self._starts: dict[tuple[int, str], dict] = {}
 

@@ -128,7 +128,7 @@ class RL2Agent(Agent):
             self.ood = None  # statistics of an older score would misread this one
         self.scaling = outcome_scale.CampaignScaling(
             self.card,
-            partial(self._update_belief_fn, self.params),
+            outcome_scale.stepwise(partial(self._update_belief_fn, self.params)),
             lambda space, mode: self._arrays(space, self.init_belief(space, 0, mode)),
         )
         # The belief layout is part of the version: a snapshot of another layout is replayed.

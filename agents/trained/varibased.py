@@ -149,7 +149,7 @@ class _Trained(Agent):
         self.planner_default = PlanningBudget(**self.card["planner_default"])
         self.scaling = outcome_scale.CampaignScaling(
             self.card,
-            functools.partial(self._update_fn, self.params),
+            functools.partial(self._replay_fn, self.params),
             lambda space, mode: self._state(self.init_belief(space, 0, mode)),
         )
         tag = self.scaling.version_tag
@@ -224,6 +224,13 @@ class _Trained(Agent):
         hyper = self._hyper(belief)
         new = self.planning.absorb(params, hyper, action_vec, outcome)
         return self._belief_arrays(new, hyper.belief)
+
+    def _replay_fn(self, params, start: dict, actions, outcomes, count):
+        """The belief after a history, its sequence-model steps in one parallel call."""
+        hyper, before = self.planning.absorb_history(
+            params, self._hyper(start), actions, outcomes, count
+        )
+        return self._belief_arrays(hyper, before)
 
     def _nll_fn(self, params, belief: dict, action_vec, outcome):
         """Predictive NLL of the outcome under the belief before it (latent samples keyed by

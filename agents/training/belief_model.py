@@ -95,6 +95,39 @@ class BeliefPlanning:
         features = advance(state.features, action_vec, outcome)
         return self._encode(params, state.carry, features, action_vec, outcome, False)
 
+    def absorb_history(
+        self, params, start: HyperState, actions: jax.Array, outcomes: jax.Array, count
+    ) -> tuple[HyperState, Gaussian]:
+        """``absorb`` of the last ``count`` of ``L`` observations (``actions`` [L, A],
+        ``outcomes`` [L], left-padded) into the fresh hyper-state ``start``, with the whole
+        history in one parallel sequence-model call (``encode``) instead of ``count`` steps;
+        returns the hyper-state and the belief before the last observation.
+
+        The call reads ``L + 1`` inputs: the padding, the empty first input that ``initial``
+        reads (where the sequence resets, so the padding is forgotten), then the history."""
+        length = outcomes.shape[0]
+        real = jnp.arange(length) >= length - count
+
+        def advanced(features, observation):
+            action, outcome, keep = observation
+            new = jax.tree.map(
+                lambda n, o: jnp.where(keep, n, o), advance(features, action, outcome), features
+            )
+            return new, feature_vector(new, self.family)
+
+        first = start.features
+        features, states = jax.lax.scan(advanced, first, (actions, outcomes, real))
+        states = jnp.concatenate([feature_vector(first, self.family)[None], states])
+        actions = jnp.concatenate([jnp.zeros_like(actions[:1]), actions])
+        outcomes = jnp.concatenate([jnp.zeros((1,)), jnp.where(real, outcomes, 0.0)])
+        resets = jnp.arange(length + 1) <= length - count
+        carry, beliefs = self.net.apply(
+            params, start.carry, actions, outcomes.astype(jnp.float32), states, resets,
+            method="encode",
+        )  # fmt: skip
+        last, before = (jax.tree.map(lambda x, i=i: x[i], beliefs) for i in (length, length - 1))
+        return HyperState(carry, last, features), before
+
     def _encode(self, params, carry, features, action_vec, outcome, reset) -> HyperState:
         if action_vec is None:
             action_vec = jnp.zeros((self.family.action_dim,), jnp.float32)

@@ -1,10 +1,13 @@
 """The shipped VariBAsED agents end to end through the Agent interface (skipped without
 their checkpoints in agents/checkpoints/)."""
 
+import functools
+
 import jax
 import numpy as np
 import pytest
 
+from agents import outcome_scale
 from agents.base import PlanningBudget, dumps_belief, loads_belief
 from agents.space import DesignSpace
 from agents.trained.varibased import VariBAsEDAgent, VariBAsEDBanditAgent, available
@@ -195,3 +198,26 @@ def test_a_campaign_in_other_units_gets_the_same_proposals_and_its_own_units_bac
     continuous_agent,
 ):
     assert_units_do_not_matter(continuous_agent, SMALL)
+
+
+@pytest.mark.parametrize("count", [1, 5, 8, 11])
+def test_the_parallel_history_replay_is_the_step_by_step_one(continuous_agent, count):
+    """``absorb_history`` (one ``encode`` call over the left-padded history) gives the
+    belief that ``count`` ``absorb`` steps give."""
+    agent = continuous_agent
+    space = DesignSpace.build(
+        [{"name": f"x{i}", "type": "continuous", "low": 0, "high": 1} for i in range(3)]
+    )
+    rng = np.random.default_rng(count)
+    history = outcome_scale.empty_history(agent.family.action_dim)
+    for _ in range(count):
+        x = agent.action_vector(space, rng.uniform(size=3))
+        history = outcome_scale.with_observation(history, x, rng.normal())
+    arrays = outcome_scale.padded_history(*history.values())
+    start = agent._state(agent.init_belief(space, 0, "best_found"))
+    parallel = jax.jit(functools.partial(agent._replay_fn, agent.params))(start, *arrays)
+    steps = outcome_scale.stepwise(functools.partial(agent._update_fn, agent.params))
+    one_by_one = jax.jit(steps)(start, *arrays)
+    assert int(parallel["t"]) == count
+    for name in one_by_one:
+        np.testing.assert_allclose(parallel[name], one_by_one[name], rtol=1e-4, atol=1e-5)

@@ -51,5 +51,6 @@ def test_replay_folds_the_step_over_the_first_count_observations_only():
     actions, outcomes, count = outcome_scale.padded_history(*history.values())
     assert actions.shape == (outcome_scale.SHORTEST_REPLAY, 2) and count == 2
     start = {"total": jnp.float32(0.0), "t": jnp.int32(0)}
-    end = outcome_scale.replay(step, start, jnp.asarray(actions), jnp.asarray(outcomes), count)
+    replay = outcome_scale.stepwise(step)
+    end = replay(start, jnp.asarray(actions), jnp.asarray(outcomes), count)
     assert float(end["total"]) == pytest.approx(9.0 - 1.0) and int(end["t"]) == 2
