@@ -236,8 +236,8 @@ def main(
     continuous: Annotated[bool, typer.Option(help="run the fourier/gp cells")] = True,
     bandits: Annotated[bool, typer.Option(help="run the bandit cells")] = True,
     gridworld: Annotated[bool, typer.Option(help="run the gridworld cell")] = True,
-    json_path: Annotated[Path, typer.Option("--json")] = Path("results/agents.json"),
-    plots: Annotated[Path, typer.Option("--plots")] = Path("results/agents"),
+    json_path: Annotated[Path, typer.Option("--json")] = Path("benchmarks/results/agents.json"),
+    plots: Annotated[Path, typer.Option("--plots")] = Path("benchmarks/results/agents"),
 ) -> None:
     """Run the evaluation cells whose trained agent is shipped; table, JSON and PNG plots."""
     console = Console()

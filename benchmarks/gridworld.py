@@ -197,8 +197,8 @@ def results_table(rows: list[dict[str, Any]]) -> Table:
 
 def main(
     tasks: Annotated[int, typer.Option(help="tasks (fresh seeds)")] = 128,
-    json_path: Annotated[Path, typer.Option("--json")] = Path("results/gridworld.json"),
-    plot: Annotated[Path, typer.Option("--plot")] = Path("results/gridworld.png"),
+    json_path: Annotated[Path, typer.Option("--json")] = Path("benchmarks/results/gridworld.json"),
+    plot: Annotated[Path, typer.Option("--plot")] = Path("benchmarks/results/gridworld.png"),
 ) -> None:
     """Run the gridworld cell alone; table, JSON and the per-episode plot."""
     rows = gridworld_cell(tasks)
