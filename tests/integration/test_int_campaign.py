@@ -10,7 +10,9 @@ import jax
 import numpy as np
 import pytest
 
+from agents.registry import agent_ids
 from service.client import BasilError
+from simulators import fourier
 from simulators.fourier import Fourier
 from simulators.lab import Lab
 
@@ -116,3 +118,25 @@ def test_concurrent_proposals_never_share_a_candidate(admin, box):
     indices = [e["candidate_index"] for e in handed_out]
     assert len(indices) == 16 and len(set(indices)) == 16
     assert len(list(admin.iter_experiments(cid, status="pending"))) == 16
+
+
+@pytest.mark.skipif("varibased" not in agent_ids(), reason="no shipped varibased checkpoint")
+def test_varibased_proposes_the_same_whatever_units_the_lab_reports_in(client, new_campaign):
+    """A lab reporting its yield in percent (``100 y + 5``) gets the proposals of a lab
+    reporting ``y``, and the predictive back in percent."""
+    task = Fourier(dims=2).sample_task(jax.random.key(4))
+    units = {"y": lambda y: y, "percent": lambda y: 100.0 * y + 5.0}
+    campaigns = {name: new_campaign("varibased", reward="cumulative")["id"] for name in units}
+    for _ in range(5):
+        proposed = {name: client.propose(cid)["experiments"][0] for name, cid in campaigns.items()}
+        parameters = proposed["y"]["parameters"]
+        assert proposed["percent"]["parameters"] == pytest.approx(parameters, rel=1e-5)
+        y = float(fourier.value(task, jax.numpy.asarray(_to_unit(parameters))))
+        for name, cid in campaigns.items():
+            client.tell(cid, proposed[name]["id"], units[name](y))
+    at = [{"temperature": 50.0, "ratio": 0.1}]
+    plain, percent = (client.belief(cid, at=at) for cid in campaigns.values())
+    assert percent["entropy"] == pytest.approx(plain["entropy"], rel=1e-4)
+    mean, std = (plain["predictions"][0][k] for k in ("mean", "std"))
+    assert percent["predictions"][0]["mean"] == pytest.approx(100.0 * mean + 5.0, rel=1e-4)
+    assert percent["predictions"][0]["std"] == pytest.approx(100.0 * std, rel=1e-4)
