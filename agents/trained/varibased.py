@@ -8,9 +8,10 @@
 The belief is the sequence-model carry and everything the planner's state needs, as numpy
 arrays. Outcomes enter the network standardised on the campaign's own data
 (``agents.outcome_scale``), so a campaign may report in any units: ``update`` appends the
-observation to the belief's history and replays it with one compiled scan. A card without
-an ``outcome_reference`` (the bandit's binary outcomes) takes outcomes in its prior's units
-instead, and ``update`` is one compiled sequence-model step. ``propose`` fantasises pending
+observation to the belief's history and replays it in one compiled, parallel sequence-model
+pass (``BeliefPlanning.absorb_history``). A card without an ``outcome_reference`` (the
+bandit's binary outcomes) takes outcomes in its prior's units instead, and ``update`` is
+one compiled sequence-model step. ``propose`` fantasises pending
 experiments and earlier batch items with outcomes sampled from the agent's own predictive,
 then plans with belief-SMC; the root estimate's most probable atom is proposed in a box,
 its arm with the most mass among arms. Over a pool the atoms are unused candidates drawn by
