@@ -30,7 +30,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-HISTORY_KEYS = ("history_x", "history_y")  # frame actions [n, A] and raw frame outcomes [n]
+# Frame actions [n, A] (float32) and raw frame outcomes [n] (float64: a lab may report
+# values far from zero, 1e6 + y, whose variation float32 would round away).
+HISTORY_KEYS = ("history_x", "history_y")
 SHORTEST_REPLAY = 8  # replays compile for 8, 16, 32, ... observations
 
 
@@ -72,19 +74,20 @@ def campaign_frame(
 
 def with_observation(belief: dict, action: np.ndarray, outcome: float) -> dict[str, np.ndarray]:
     """The history keys with one more observation (raw frame outcome) appended."""
-    actions, outcomes = (np.asarray(belief[k], np.float32) for k in HISTORY_KEYS)
+    actions = np.asarray(belief[HISTORY_KEYS[0]], np.float32)
     actions = np.concatenate([actions, np.asarray(action, np.float32)[None]])
-    outcomes = np.append(outcomes, np.float32(outcome))
+    outcomes = np.append(np.asarray(belief[HISTORY_KEYS[1]], np.float64), float(outcome))
     return dict(zip(HISTORY_KEYS, (actions, outcomes), strict=True))
 
 
 def empty_history(action_dim: int) -> dict[str, np.ndarray]:
-    empty = (np.zeros((0, action_dim), np.float32), np.zeros((0,), np.float32))
+    empty = (np.zeros((0, action_dim), np.float32), np.zeros((0,), np.float64))
     return dict(zip(HISTORY_KEYS, empty, strict=True))
 
 
 def padded_history(actions: np.ndarray, outcomes: np.ndarray) -> tuple[np.ndarray, ...]:
-    """History left-padded with zeros to a power of two (at least ``SHORTEST_REPLAY``)."""
+    """History (network outcomes) left-padded with zeros to a power of two (at least
+    ``SHORTEST_REPLAY``), in float32."""
     n = len(outcomes)
     length = max(SHORTEST_REPLAY, 1 << max(n - 1, 0).bit_length())
     padded_actions = np.zeros((length, actions.shape[1]), np.float32)
@@ -129,7 +132,7 @@ class CampaignScaling:
     @property
     def version_tag(self) -> str:
         """Part of the agent's version: a belief with a history is another layout."""
-        return "+data-scaled" if self.enabled else ""
+        return "+data-scaled-f64" if self.enabled else ""
 
     def empty_history(self, action_dim: int) -> dict[str, np.ndarray]:
         return empty_history(action_dim) if self.enabled else {}
@@ -152,9 +155,11 @@ class CampaignScaling:
         replayed from the start in the new frame; and the new history."""
         history = with_observation(belief, action, y)
         shift, scale = self.frame(group, {**belief, **history, "reward": mode})
-        actions, outcomes, count = padded_history(*history.values())
+        # Scaled in float64 before the cast, so a large offset in the lab's units cancels.
+        outcomes = (history[HISTORY_KEYS[1]] - shift) / scale
+        actions, outcomes, count = padded_history(history[HISTORY_KEYS[0]], outcomes)
         key = (space.frame_dim, mode)
         if key not in self._starts:
             self._starts[key] = self._start(space, mode)
-        new = self._replay(self._starts[key], actions, (outcomes - shift) / scale, count)
+        new = self._replay(self._starts[key], actions, outcomes, count)
         return jax.device_get(new), history

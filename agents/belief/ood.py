@@ -27,7 +27,9 @@ NOISE_SCALES = (0.01, 0.1)
 
 
 def empty_ring(action_dim: int, window: int = WINDOW) -> dict[str, np.ndarray]:
-    ring = (np.zeros((window, action_dim), np.float32), np.zeros((window,), np.float32))
+    # Raw outcomes in float64, as in ``agents.outcome_scale``: the score is unit-free only
+    # if an offset far from zero does not round the outcomes' variation away.
+    ring = (np.zeros((window, action_dim), np.float32), np.zeros((window,), np.float64))
     return dict(zip(RING_KEYS, ring, strict=True))
 
 

@@ -278,7 +278,7 @@ class RL2Agent(Agent):
         if self.scaling.enabled:
             new, history = self.scaling.replayed(space, self.group(space), belief, mode, action, y)
             # The raw outcome: the GP-evidence score standardises its window itself.
-            ring = ood.remember(belief, int(arrays["t"]), action, np.float32(y))
+            ring = ood.remember(belief, int(arrays["t"]), action, float(y))
             return {**new, **ring, **history, "reward": np.array(mode)}
         shift, scale = self.outcome_frame(space, belief)
         outcome = np.float32((float(y) - shift) / scale)
@@ -370,8 +370,8 @@ class RL2Agent(Agent):
             entropy=float(entropy),
             consecutive_kl=float(kl) if step else 0.0,
             ood_score=self.ood_score(belief),
-            mean=(mean * scale + shift).astype(float),
-            std=(std * scale).astype(float),
+            mean=np.asarray(mean, float) * scale + shift,
+            std=np.asarray(std, float) * scale,
         )
 
     def ood_score(self, belief: Belief) -> float:

@@ -259,7 +259,7 @@ class _Trained(Agent):
         mode = str(belief["reward"])
         new, history = self.scaling.replayed(space, self.group(space), belief, mode, action, y)
         # The raw outcome: the GP-evidence score standardises its window itself.
-        memory = self._ood_memory(belief, state, action, np.float32(y))
+        memory = self._ood_memory(belief, state, action, float(y))
         return {**new, **memory, **history, "reward": belief["reward"]}
 
     def _empty_ood_memory(self) -> dict[str, np.ndarray]:
@@ -405,8 +405,8 @@ class _Trained(Agent):
         actions = self.action_vector(space, query)
         mean, std = self._moments(hyper, jnp.asarray(actions), jax.random.key(0))
         shift, scale = self.outcome_frame(space, belief)
-        mean = np.asarray(mean) * scale + shift
-        std = np.asarray(std) * scale
+        mean = np.asarray(mean, float) * scale + shift
+        std = np.asarray(std, float) * scale
         current = Gaussian(belief["mean"], belief["log_std"])
         previous = Gaussian(belief["previous_mean"], belief["previous_log_std"])
         step = int(belief["t"])
@@ -415,8 +415,8 @@ class _Trained(Agent):
             entropy=float(gaussian_entropy(current)),
             consecutive_kl=float(gaussian_kl(current, previous)) if step else 0.0,
             ood_score=self.ood_score(belief),
-            mean=mean.astype(float),
-            std=std.astype(float),
+            mean=mean,
+            std=std,
         )
 
     def ood_score(self, belief: Belief) -> float:

@@ -44,6 +44,6 @@ def test_ring_overwrites_the_oldest_slot_and_scores_match_the_batched_trace():
     trace = ood.trace_scores(calibration, x[:1], y[:1])[0]
     for t in range(30):
         belief = {"t": t + 1, **ood.remember(belief, t, x[0, t], y[0, t])}
-        assert belief["recent_y"][t % 10] == np.float32(y[0, t])
+        assert belief["recent_y"][t % 10] == y[0, t]  # exactly: float64
         assert ood.score(calibration, belief) == pytest.approx(trace[t], rel=1e-3, abs=1e-3)
     assert ood.score(calibration, {"t": 1, **ood.empty_ring(2, window=10)}) == 0.0
