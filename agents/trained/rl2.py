@@ -347,10 +347,12 @@ class RL2Agent(Agent):
         return Proposal(space.pool[index], index)
 
     # --- summaries ----------------------------------------------------------------------
-    def _summary_fn(self, params, belief: Belief, actions, key):
-        """Predictive moments at ``actions`` [Q, action_dim], Laplace entropy and KL."""
+    def _summary_fn(self, params, belief: Belief, actions):
+        """Predictive moments at ``actions`` [Q, action_dim], Laplace entropy and KL (latent
+        samples from a fixed key made inside the trace: a summary depends on the belief
+        alone)."""
         state = self._unpack(belief)
-        keys = jax.random.split(key, actions.shape[0])
+        keys = jax.random.split(jax.random.key(0), actions.shape[0])
         moments = jax.vmap(self.planning.predictive_moments, (None, 0, None, 0))
         mean, std = moments(params, keys, state.hyper, actions)
         current = laplace.GaussianBelief(state.hyper.belief.mean, state.laplace.precision)
@@ -359,9 +361,7 @@ class RL2Agent(Agent):
     def summarize(self, space: DesignSpace, belief: Belief, query: np.ndarray) -> BeliefSummary:
         query = np.asarray(query, np.float32).reshape(-1, space.frame_dim)
         mean, std, entropy, kl = jax.device_get(
-            self._summary(
-                self._arrays(space, belief), self.action_vector(space, query), jax.random.key(0)
-            )
+            self._summary(self._arrays(space, belief), self.action_vector(space, query))
         )
         shift, scale = self.outcome_frame(space, belief)
         step = int(belief["t"])

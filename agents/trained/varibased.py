@@ -393,17 +393,19 @@ class _Trained(Agent):
         return Proposal(space.pool[index], index)
 
     # --- summaries ----------------------------------------------------------------------
-    def _moments_fn(self, params, hyper, actions, key):
-        keys = jax.random.split(key, actions.shape[0])
+    def _moments_fn(self, params, hyper, actions):
+        # A fixed key, made inside the trace: a summary is a function of the belief alone,
+        # and an eager key cost a tenth of a millisecond per call.
+        keys = jax.random.split(jax.random.key(0), actions.shape[0])
         return jax.vmap(self.planning.predictive_moments, (None, 0, None, 0))(
             params, keys, hyper, actions
         )
 
     def summarize(self, space: DesignSpace, belief: Belief, query: np.ndarray) -> BeliefSummary:
-        hyper = self._hyper(belief)
+        # Host arrays, one transfer with the call: ``jnp.asarray`` per leaf cost 0.7 ms.
+        hyper = self._hyper(belief, np.asarray)
         query = np.asarray(query, np.float32).reshape(-1, space.frame_dim)
-        actions = self.action_vector(space, query)
-        mean, std = self._moments(hyper, jnp.asarray(actions), jax.random.key(0))
+        mean, std = self._moments(hyper, self.action_vector(space, query))
         shift, scale = self.outcome_frame(space, belief)
         mean = np.asarray(mean, float) * scale + shift
         std = np.asarray(std, float) * scale
