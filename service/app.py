@@ -39,6 +39,7 @@ def create_app(settings: Settings | None = None, *, migrate: bool = True) -> Fas
         runtime = app.state.runtime = _runtime(settings)
         app.state.metrics = metrics.app_registry(runtime.db)
         metrics.listen_to_jax()
+        metrics.time_gc()
         hosted = [registry.get_agent(a) for a in registry.agent_ids()] if settings.warm_up else []
         executor.start(settings.jax_cache_dir, settings.merge_proposals, warm_up=hosted)
         if runtime.worker is not None:

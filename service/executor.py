@@ -20,7 +20,10 @@ It keeps compiled planners warm two more ways:
   from disk instead of recompiling them;
 - a warm-up thread, started with the app, that queues one dummy proposal per hosted agent
   on typical shapes; the planner thread serves it only when no request waits, and
-  ``/readyz`` does not wait for it.
+  ``/readyz`` does not wait for it. When it is done it freezes the objects alive then
+  (``freeze_long_lived``): the loaded agents and their compiled planners, about 600,000
+  objects, which every full garbage collection would otherwise scan again, holding the GIL
+  for 0.3 s (a p99 spike for every request in flight).
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ from __future__ import annotations
 import collections
 import contextlib
 import functools
+import gc
 import logging
 import threading
 import time
@@ -235,6 +239,7 @@ class PlannerThread:
         metrics.WARM_UP.set(1)
         try:
             self._warm_up_all(agents)
+            freeze_long_lived()
         finally:
             metrics.WARM_UP.set(0)
 
@@ -322,6 +327,16 @@ def configure_compilation_cache(directory: Path) -> None:
 
 
 _planner = PlannerThread()
+
+
+def freeze_long_lived() -> None:
+    """Collect the garbage, then move every object still alive out of the cyclic garbage
+    collector's sight for good (``gc.freeze``): later collections scan only what came after.
+    The frozen objects are still freed by reference counting; one that later dies in a
+    reference cycle is not reclaimed, which costs little for objects that live as long as
+    the process anyway."""
+    gc.collect()
+    gc.freeze()
 
 
 def start(cache_dir: Path, merge: bool, warm_up: Iterable[Agent] = ()) -> PlannerThread:

@@ -13,6 +13,7 @@ planners run outside the executor; persistent-cache hits are counted apart.
 
 from __future__ import annotations
 
+import gc
 import threading
 import time
 from collections.abc import Iterator
@@ -86,6 +87,20 @@ WARM_UP = Gauge(
     registry=PROCESS_REGISTRY,
 )
 
+GC_PAUSE = Histogram(
+    "basil_gc_pause_seconds",
+    "cyclic garbage collections by generation; the GIL is held, so every request waits",
+    ["generation"],
+    buckets=(0.0005, 0.002, 0.01, 0.05, 0.1, 0.25, 0.5, 1),
+    registry=PROCESS_REGISTRY,
+)
+GC_FROZEN = Gauge(
+    "basil_gc_frozen_objects",
+    "objects the warm-up moved out of the garbage collector's sight (gc.freeze)",
+    registry=PROCESS_REGISTRY,
+)
+GC_FROZEN.set_function(gc.get_freeze_count)
+
 _BACKEND_COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
 _CACHE_HIT_EVENT = "/jax/compilation_cache/cache_hits"
 _listening = False
@@ -114,6 +129,28 @@ def listen_to_jax() -> None:
         jax.monitoring.register_event_duration_secs_listener(_on_duration)
         jax.monitoring.register_event_listener(_on_event)
         _listening = True
+
+
+_gc_pauses = tuple(GC_PAUSE.labels(str(g)) for g in range(3))
+_gc_started = 0.0
+_timing_gc = False
+
+
+def _on_gc(phase: str, info: dict) -> None:
+    global _gc_started
+    if phase == "start":
+        _gc_started = time.perf_counter()
+    else:
+        _gc_pauses[info["generation"]].observe(time.perf_counter() - _gc_started)
+
+
+def time_gc() -> None:
+    """Feed ``basil_gc_pause_seconds`` from the collector's callbacks (once per process)."""
+    global _timing_gc
+    with _listening_lock:
+        if not _timing_gc:
+            gc.callbacks.append(_on_gc)
+            _timing_gc = True
 
 
 def observe_plan(agent_id: str, count: int, seconds: float) -> None:
@@ -173,6 +210,8 @@ def app_registry(db: Database) -> CollectorRegistry:
         COMPILE_CACHE_HITS,
         OBSERVATIONS,
         WARM_UP,
+        GC_PAUSE,
+        GC_FROZEN,
     ):
         registry.register(collector)
     registry.register(JobQueueCollector(db))

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import gc
+
 import jax
 import jax.numpy as jnp
 from prometheus_client.parser import text_string_to_metric_families
@@ -114,3 +116,14 @@ def test_prod_metrics_count_jax_compilations(client):
     after = scrape(client)
     assert value(after, "basil_jax_compilations_total") >= before + 1
     assert value(after, "basil_jax_compile_seconds_total") > 0
+
+
+def test_prod_metrics_time_every_garbage_collection(client):
+    """A full collection holds the GIL (0.25 s in a warmed-up server before the warm-up
+    froze what it loaded): ``/metrics`` shows each one's pause by generation."""
+    before = value(scrape(client), "basil_gc_pause_seconds_count", generation="2")
+    gc.collect()
+    after = scrape(client)
+    assert value(after, "basil_gc_pause_seconds_count", generation="2") >= before + 1
+    assert value(after, "basil_gc_pause_seconds_sum", generation="2") > 0
+    assert ("basil_gc_frozen_objects", ()) in after

@@ -3,6 +3,7 @@ requests with a bounded wait, the persistent compilation cache."""
 
 from __future__ import annotations
 
+import gc
 import threading
 
 import jax
@@ -14,7 +15,16 @@ from agents.base import PlanningBudget, Proposal, ProposalRequest
 from agents.baselines.gp_agents import GPExpectedImprovement, GPThompson
 from agents.baselines.random import RandomAgent
 from agents.space import DesignSpace
-from service import executor
+from service import executor, metrics
+
+
+@pytest.fixture(autouse=True)
+def _unfrozen():
+    """A warm-up freezes the objects alive at its end; the rest of the suite collects them
+    as usual."""
+    yield
+    gc.unfreeze()
+
 
 BOX = DesignSpace.build(
     [{"name": f"x{i}", "type": "continuous", "low": 0.0, "high": 1.0} for i in range(2)]
@@ -269,3 +279,14 @@ def test_planning_key_is_the_seed_and_version_folded_in(seed):
             jax.random.key_data(executor.planning_key(seed, version)),
             jax.random.key_data(eager),
         )
+
+
+def test_the_warm_up_freezes_what_is_alive_when_it_is_done():
+    """Full garbage collections then no longer scan the loaded agents and their compiled
+    planners (see ``executor.freeze_long_lived``); ``/metrics`` reports how many it froze."""
+    alive = {"loaded before the warm-up": []}  # a dict is tracked by the collector
+    assert any(o is alive for o in gc.get_objects())
+    executor.PlannerThread().start_warm_up([_RecordingAgent()]).join()
+    assert not any(o is alive for o in gc.get_objects())  # frozen: out of every generation
+    frozen = metrics.PROCESS_REGISTRY.get_sample_value("basil_gc_frozen_objects")
+    assert frozen == gc.get_freeze_count() > 0
