@@ -59,17 +59,30 @@ def reference_table(outcomes: np.ndarray, cells: list[tuple[str, int, str]]) -> 
 
 
 def campaign_frame(
-    outcomes: np.ndarray, reference: dict[str, list[float]], prior_mean: float, prior_std: float
-) -> tuple[float, float]:
-    """``(shift, scale)`` that map the campaign's raw frame outcomes into network units."""
-    outcomes = np.asarray(outcomes, float)
-    n = len(outcomes)
-    if n == 0:
-        return prior_mean, prior_std
-    at = min(n, len(reference["mean"])) - 1
-    spread = outcomes.std(ddof=1) if n > 1 else 0.0
-    scale = spread / reference["std"][at] if spread > 0 else prior_std
-    return float(outcomes.mean() - scale * reference["mean"][at]), float(scale)
+    outcomes: Any,
+    reference: dict[str, Any],
+    prior_mean: float,
+    prior_std: float,
+    real: Any = None,
+    xp: Any = np,
+) -> tuple[Any, Any]:
+    """``(shift, scale)`` that map the campaign's raw frame outcomes into network units.
+
+    ``real`` masks the observed entries of a fixed-shape ``outcomes`` (all, when None), and
+    ``xp=jnp`` traces the same rule (training under the hosted frame); hosting calls it with
+    NumPy in float64 and gets floats back."""
+    real = xp.ones(outcomes.shape, bool) if real is None else real
+    n = xp.sum(real)
+    mean = xp.sum(xp.where(real, outcomes, 0.0)) / xp.maximum(n, 1)
+    squares = xp.sum(xp.where(real, (outcomes - mean) ** 2, 0.0))
+    spread = xp.sqrt(squares / xp.maximum(n - 1, 1))  # zero for fewer than two outcomes
+    at = xp.clip(n, 1, len(reference["mean"])) - 1
+    ref_mean, ref_std = (xp.asarray(reference[k])[at] for k in ("mean", "std"))
+    scale = xp.where(spread > 0, spread / ref_std, prior_std)
+    shift = xp.where(n == 0, prior_mean, mean - scale * ref_mean)
+    if xp is np:
+        return float(shift), float(scale)
+    return shift, scale
 
 
 def with_observation(belief: dict, action: np.ndarray, outcome: float) -> dict[str, np.ndarray]:

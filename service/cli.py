@@ -100,6 +100,9 @@ def train(
     ),
     learning_rate: float | None = typer.Option(None, help="replace the preset's (VariBAsED)"),
     decay: bool = typer.Option(False, help="cosine-decay the learning rate to a tenth"),
+    hosted_frame: bool = typer.Option(
+        False, help="train in the hosted data frame of --init-from's card (varibased)"
+    ),
 ) -> None:
     """Train a shipped agent; writes its checkpoint and model card to agents/checkpoints/."""
     if agent not in TRAINABLE:
@@ -123,6 +126,7 @@ def train(
         init_from=init_from,
         learning_rate=learning_rate,
         decay=decay,
+        hosted_frame=hosted_frame,
     )
     typer.echo(f"checkpoint written to {path}")
 

@@ -10,6 +10,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from agents import outcome_scale
 from agents.planning.smc import SMCConfig, run_smc
 from agents.training.belief_model import BeliefPlanning, HyperState
 from agents.training.tasks import Group, TaskFamily, reward_for, standardise
@@ -57,6 +58,27 @@ def act(
     return Decision(to_vec(chosen), jax.vmap(to_vec)(atoms), probs, value)
 
 
+def data_frame(frame_reference: jax.Array, mask, best_found, outcomes, real):
+    """``(shift, scale)`` of the hosted data frame (``outcome_scale.campaign_frame``) for
+    standardised ``outcomes`` [T] observed where ``real``, from ``frame_reference``
+    [A + 1, 2, 2, T] (the card's reference per campaign size and ``best_found``)."""
+    reference = frame_reference[jnp.sum(mask).astype(jnp.int32), best_found.astype(jnp.int32)]
+    statistics = {"mean": reference[0], "std": reference[1]}
+    return outcome_scale.campaign_frame(outcomes, statistics, 0.0, 1.0, real=real, xp=jnp)
+
+
+def hosted_hyper(planning: BeliefPlanning, params, frame_reference, start: HyperState, history):
+    """The hyper-state the hosted agent acts on after ``history`` (left-padded actions [T, A],
+    standardised outcomes [T], count): the history in its data frame, replayed from the fresh
+    hyper-state ``start`` (as ``outcome_scale.CampaignScaling`` does)."""
+    actions, outcomes, count = history
+    real = jnp.arange(outcomes.shape[0]) >= outcomes.shape[0] - count
+    features = start.features
+    shift, scale = data_frame(frame_reference, features.mask, features.best_found, outcomes, real)
+    framed = jnp.where(real, (outcomes - shift) / scale, 0.0)
+    return planning.absorb_history(params, start, actions, framed, count)[0]
+
+
 class Regret(NamedTuple):
     """Per campaign [C] (groups x modes x tasks, in ``campaign_cells`` order)."""
 
@@ -70,10 +92,11 @@ def campaign_cells(family: TaskFamily, modes: tuple[str, ...]) -> list[tuple[Gro
     return [(group, mode) for group in family.groups for mode in modes]
 
 
-def _campaigns(planning, family, params, modes, task_keys, key, policy):
+def _campaigns(planning, family, params, modes, task_keys, key, policy, frame_reference=None):
     """Run one ``horizon``-step campaign per (group, mode, task key) in one scan, acting with
     ``policy(key, hyper) -> action_vec [C, A]``; returns per-step raw values, standardised
-    outcomes, the hyper-states acted on, and the best values."""
+    outcomes, the hyper-states absorbed in the prior's units, and the best values. With a
+    ``frame_reference`` the policy acts on the hyper-states of the hosted data frame."""
     cells = campaign_cells(family, modes)
     n = task_keys.shape[0]
     tasks, hypers, best_values = [], [], []
@@ -91,10 +114,23 @@ def _campaigns(planning, family, params, modes, task_keys, key, policy):
         for (group, _), t in zip(cells, tasks, strict=True)
     ]
 
+    starts, horizon = hyper, family.horizon
+    history = (
+        jnp.zeros((hyper.features.t.shape[0], horizon, family.action_dim)),
+        jnp.zeros((hyper.features.t.shape[0], horizon)),
+        jnp.array(0, jnp.int32),
+    )
+    hosted = jax.vmap(
+        lambda start, actions, outcomes, count: hosted_hyper(
+            planning, params, frame_reference, start, (actions, outcomes, count)
+        ),
+        (0, 0, 0, None),
+    )
+
     def one_step(carry, step_key):
-        hyper, env_states = carry
+        hyper, env_states, history = carry
         act_key, env_key = jax.random.split(step_key)
-        action = policy(act_key, hyper)
+        action = policy(act_key, hyper if frame_reference is None else hosted(starts, *history))
         outcomes, values, new_states = [], [], []
         for c, (group, _) in enumerate(cells):
             mine = action[c * n : (c + 1) * n]
@@ -109,10 +145,19 @@ def _campaigns(planning, family, params, modes, task_keys, key, policy):
             values.append(jax.vmap(group.mean_outcome)(tasks[c], mine))
         outcome = jnp.concatenate(outcomes)
         absorbed = jax.vmap(planning.absorb, (None, 0, 0, 0))(params, hyper, action, outcome)
-        return (absorbed, new_states), (jnp.concatenate(values), outcome, action, hyper)
+        past_actions, past_outcomes, count = history
+        history = (
+            jnp.concatenate([past_actions[:, 1:], action[:, None]], axis=1),
+            jnp.concatenate([past_outcomes[:, 1:], outcome[:, None]], axis=1),
+            count + 1,
+        )
+        carry = (absorbed, new_states, history)
+        return carry, (jnp.concatenate(values), outcome, action, hyper)
 
     steps = jax.random.split(key, family.horizon)
-    _, (values, outcomes, actions, acted_on) = jax.lax.scan(one_step, (hyper, env_states), steps)
+    _, (values, outcomes, actions, acted_on) = jax.lax.scan(
+        one_step, (hyper, env_states, history), steps
+    )
     return values.T, outcomes.T, actions, acted_on, jnp.concatenate(best_values)
 
 
@@ -127,16 +172,18 @@ def held_out_regret(
     modes: tuple[str, ...],
     search: bool = True,
     greedy: bool = True,
+    frame_reference: jax.Array | None = None,
 ) -> Regret:
     """One campaign per task key [n] for every group and reward mode, acting as the hosted
-    agent does (belief-SMC, ``planning.decision`` when ``greedy``)."""
+    agent does (belief-SMC, ``planning.decision`` when ``greedy``; in its data frame when
+    given the ``frame_reference``)."""
 
     def policy(act_key, hyper):
         return act(planning, smc, params, act_key, hyper, search=search, greedy=greedy).action
 
     family = planning.family
     values, outcomes, _, acted_on, best = _campaigns(
-        planning, family, params, modes, task_keys, key, policy
+        planning, family, params, modes, task_keys, key, policy, frame_reference
     )
     rewards = jax.vmap(jax.vmap(reward_for))(acted_on.features, outcomes.T)
     simple = best[:, None] - jax.lax.cummax(values, axis=1)

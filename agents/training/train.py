@@ -26,6 +26,7 @@ from typing import Any, NamedTuple
 
 import flax.serialization
 import jax
+import jax.numpy as jnp
 import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
@@ -117,7 +118,13 @@ def evaluate(alg: VariBAsED, params, tasks: int, seed: int = HELD_OUT_SEED) -> d
     modes = alg.family.reward_modes
     task_keys = jax.random.split(jax.random.key(seed), tasks)
     regret = held_out_regret(
-        alg.planning, alg.config.smc(), params, task_keys, jax.random.key(seed + 1), modes=modes
+        alg.planning,
+        alg.config.smc(),
+        params,
+        task_keys,
+        jax.random.key(seed + 1),
+        modes=modes,
+        frame_reference=alg.frame_reference,
     )
     simple = np.asarray(regret.simple[:, -1]).reshape(-1, tasks).mean(axis=1)
     cumulative = np.asarray(regret.cumulative[:, -1]).reshape(-1, tasks).mean(axis=1)
@@ -173,6 +180,7 @@ def train(
     init_from: Path | None = None,
     learning_rate: float | None = None,
     decay: bool = False,
+    hosted_frame: bool = False,
 ) -> Path:
     """Train ``agent`` for ``steps`` env steps (or ``minutes`` of wall time, whichever comes
     first); returns the checkpoint path. Held-out regret every ``eval_every`` iterations.
@@ -180,7 +188,9 @@ def train(
     ``init_from`` starts from a checkpoint's parameters (same network; fresh optimiser and
     streams) and its model card's history is carried into the new card, so a fine-tuned
     agent's card still gives its whole training time. ``learning_rate`` replaces the
-    preset's; ``decay`` cosine-decays it to a tenth over the ``steps`` of this run."""
+    preset's; ``decay`` cosine-decays it to a tenth over the ``steps`` of this run.
+    ``hosted_frame`` (with an ``init_from`` whose card has an ``outcome_reference``) trains
+    and evaluates in the data frame the hosted agent uses, and keeps that reference."""
     console = Console(stderr=True)
     # Compiling the training step dominates short runs on a CPU: keep compiled executables.
     jax.config.update("jax_compilation_cache_dir", str(Path(work_dir) / "jax-cache"))
@@ -194,7 +204,11 @@ def train(
         decay_updates=iterations * config.updates_per_iteration if decay else 0,
     )
     net_config = NetworkConfig(family.action_kind, family.action_dim, family.state_dim, **network)
-    alg = VariBAsED(net_config, family, config)
+    reference = _init_card(init_from).get("outcome_reference") if hosted_frame else None
+    if hosted_frame and reference is None:
+        raise ValueError("hosted_frame needs init_from a card with an outcome_reference")
+    frame = None if reference is None else frame_reference_table(reference, family)
+    alg = VariBAsED(net_config, family, config, frame)
     state = alg.init(jax.random.key(seed))
     warm_start = None
     if init_from is not None:
@@ -277,6 +291,7 @@ def train(
         init_from=None if init_from is None else str(init_from),
         learning_rate=learning_rate,
         decay=decay,
+        hosted_frame=hosted_frame,
     )
     earlier_wall = warm_start["total_wall_time_s"] if warm_start else 0.0
     card = {
@@ -311,6 +326,8 @@ def train(
     }
     if family.outcome_kind == "bernoulli":
         card["belief_gap"] = belief_gap(alg, best.params)
+    elif reference is not None:  # the frame it was trained in
+        card["outcome_reference"] = reference
     else:
         card["outcome_reference"] = outcome_reference(alg.planning, alg.config.smc(), best.params)
     (out_dir / f"{agent}.json").write_text(json.dumps(card, indent=2) + "\n")
@@ -326,11 +343,26 @@ def _warm_started(alg: VariBAsED, state: TrainState, checkpoint: Path, seed: int
         raise ValueError(f"{checkpoint} holds another network: {net_config.to_json()}")
     streams = alg.init_streams(params, jax.random.fold_in(jax.random.key(seed), 1))
     state = state._replace(params=params, opt_state=alg.optimizer.init(params), streams=streams)
-    card_path = checkpoint.with_suffix(".json")
-    card = json.loads(card_path.read_text()) if card_path.exists() else {}
+    card = _init_card(checkpoint)
     wall = card.get("total_wall_time_s", card.get("wall_time_s", 0.0))
     earlier = {k: card.get(k) for k in ("call", "date", "wall_time_s", "env_steps", "warm_start")}
     return state, {"checkpoint": checkpoint.name, "total_wall_time_s": wall, "earlier": earlier}
+
+
+def _init_card(checkpoint: Path | None) -> dict:
+    """The model card beside a checkpoint ({} when there is none)."""
+    card_path = None if checkpoint is None else Path(checkpoint).with_suffix(".json")
+    return json.loads(card_path.read_text()) if card_path and card_path.exists() else {}
+
+
+def frame_reference_table(reference: dict, family: TaskFamily) -> jax.Array:
+    """A card's ``outcome_reference`` as [A + 1, 2, 2, T] (size, best_found, mean/std, n):
+    the groups of the family's first prior, which the hosted agent uses for any campaign."""
+    table = np.ones((family.action_dim + 1, 2, 2, family.horizon), np.float32)
+    for row in reference["groups"]:
+        if row["prior"] == family.groups[0].prior:
+            table[row["size"], int(row["mode"] == "best_found")] = row["mean"], row["std"]
+    return jnp.asarray(table)
 
 
 def _learning_curve(history: list[dict], points: int = 50) -> list[dict]:

@@ -54,15 +54,19 @@ from agents.networks.model import BeliefAgentNet, NetworkConfig, init_params, in
 from agents.networks.sequence import Carry
 from agents.planning.smc import SMCConfig
 from agents.training import buffer as replay
-from agents.training.acting import act
+from agents.training.acting import act, data_frame
 from agents.training.belief_model import BeliefPlanning, HyperState
 from agents.training.tasks import (
+    Features,
     TaskFamily,
+    advance,
     feature_mask,
     feature_vector,
     reward_for,
     standardise,
 )
+
+FRAME_TARGET_LIMIT = 10.0  # reframed outcomes are capped here in the loss (``reframed``)
 
 
 @dataclass(frozen=True)
@@ -192,8 +196,21 @@ def parallel_envs(config: VariBAsEDConfig, family: TaskFamily) -> int:
 class VariBAsED:
     """The training algorithm for one (network config, task family, training config)."""
 
-    def __init__(self, net_config: NetworkConfig, family: TaskFamily, config: VariBAsEDConfig):
+    def __init__(
+        self,
+        net_config: NetworkConfig,
+        family: TaskFamily,
+        config: VariBAsEDConfig,
+        frame_reference: jax.Array | None = None,
+    ):
+        """``frame_reference`` [A + 1, 2, 2, T] (size, best_found, mean/std, n), when given,
+        trains under the hosted data frame (``reframed``)."""
         self.net_config, self.family, self.config = net_config, family, config
+        if frame_reference is not None and not (
+            config.window == config.unroll == family.horizon and config.buffer_age == 1
+        ):
+            raise ValueError("the hosted frame needs windows that are whole tasks")
+        self.frame_reference = frame_reference
         self.net = BeliefAgentNet(net_config)
         self.planning = BeliefPlanning(self.net, family)
         self.optimizer = optax.chain(
@@ -421,23 +438,81 @@ class VariBAsED:
             return -optax.sigmoid_binary_cross_entropy(dist.mean, outcome)
         return gaussian_log_prob(dist, outcome)
 
+    def reframed(self, window: Transition, position) -> Transition:
+        """A whole-task window as the hosted agent sees it when it acts at ``position``: every
+        outcome in the data frame of the ``position`` outcomes before it
+        (``outcome_scale.campaign_frame`` against the card's reference of the campaign's size
+        and mode), with the features, rewards and value targets that follow."""
+        vector = window.features[0]
+        mask, best_found = feature_mask(vector, self.family), vector[2]
+        real = jnp.arange(window.outcome.shape[0]) < position
+        shift, scale = data_frame(self.frame_reference, mask, best_found, window.outcome, real)
+        # What the agent saw is bounded in its frame; later outcomes are not: after two
+        # near-equal outcomes (15% of campaigns have scale < 0.1 at n = 2) they land tens of
+        # spreads out, and such targets would swamp the loss.
+        limit = FRAME_TARGET_LIMIT
+        outcome = jnp.clip((window.outcome - shift) / scale, -limit, limit)
+        start = Features(
+            jnp.array(0, jnp.int32),
+            jnp.array(0.0),
+            best_found,
+            mask,
+            jnp.array(0.0),
+            jnp.zeros_like(mask),
+        )
+
+        def step(features, observation):
+            action, y = observation
+            return advance(features, action, y), (feature_vector(features, self.family), features)
+
+        _, (vectors, before) = jax.lax.scan(step, start, (window.action, outcome))
+        rewards = jax.vmap(reward_for)(before, outcome)
+        returns = jnp.cumsum(rewards[::-1])[::-1]
+        # A cumulative return is affine in the outcomes, so the planner's value (in the
+        # prior's units) maps exactly; an improvement return does not, and takes its own.
+        remaining = window.outcome.shape[0] - jnp.arange(window.outcome.shape[0])
+        bound = remaining * limit  # the most a return of capped outcomes can reach
+        planner_value = jnp.clip((window.planner_value - remaining * shift) / scale, -bound, bound)
+        mix = self.config.planner_value_mix
+        mixed = mix * planner_value + (1 - mix) * returns
+        inputs = jnp.concatenate([jnp.zeros((1,)), outcome[:-1]])
+        return window._replace(
+            input_outcome=inputs,
+            outcome=outcome,
+            features=vectors,
+            value_target=jnp.where(best_found > 0, returns, mixed),
+        )
+
     def window_loss(self, params, key, window: Transition):
         cfg = self.config
-        _, beliefs = self.net.apply(
-            params,
-            jax.tree.map(lambda c: c[0], window.carry),
-            window.input_action,
-            window.input_outcome,
-            window.features,
-            window.reset,
-            method="encode",
-        )
+
+        def encoded(window):
+            return self.net.apply(
+                params,
+                jax.tree.map(lambda c: c[0], window.carry),
+                window.input_action,
+                window.input_outcome,
+                window.features,
+                window.reset,
+                method="encode",
+            )[1]
+
+        stored_beliefs = encoded(window) if self.frame_reference is None else None
+
+        def seen_at(p):
+            """The window and its beliefs as the agent sees them when it acts at ``p``."""
+            if stored_beliefs is not None:
+                return window, stored_beliefs
+            seen = self.reframed(window, p)
+            return seen, encoded(seen)
+
         positions = cfg.burn_in + jnp.arange(cfg.unroll_window)
         task_index = jnp.cumsum(window.reset)  # transitions with equal index share a task
         cached_prior = jax.tree.map(lambda x: x[0], window.prior)
         no_prior = standard_normal(self.net_config.latent_dim)
 
         def at_position(p, position_key):
+            window, beliefs = seen_at(p)
             belief = jax.tree.map(lambda x: x[p], beliefs)
             latents = gaussian_sample(
                 position_key,

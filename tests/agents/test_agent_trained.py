@@ -4,6 +4,7 @@ their checkpoints in agents/checkpoints/)."""
 import functools
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -11,6 +12,9 @@ from agents import outcome_scale
 from agents.base import PlanningBudget, dumps_belief, loads_belief
 from agents.space import DesignSpace
 from agents.trained.varibased import VariBAsEDAgent, VariBAsEDBanditAgent, available
+from agents.training.acting import hosted_hyper
+from agents.training.train import frame_reference_table, preset
+from agents.training.varibased import Transition, VariBAsED
 from simulators import fourier
 from tests.agents.ood_checks import assert_ring_score_matches_trace
 from tests.agents.scale_checks import assert_units_do_not_matter
@@ -221,3 +225,47 @@ def test_the_parallel_history_replay_is_the_step_by_step_one(continuous_agent, c
     assert int(parallel["t"]) == count
     for name in one_by_one:
         np.testing.assert_allclose(parallel[name], one_by_one[name], rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("mode", ["cumulative", "best_found"])
+def test_training_in_the_hosted_frame_sees_what_the_hosted_agent_sees(continuous_agent, mode):
+    """``acting.hosted_hyper`` (held-out regret in the data frame) and
+    ``VariBAsED.reframed`` (the loss in it) give the belief the hosted agent holds after the
+    same campaign in the prior's raw units, at every step."""
+    agent, dims, steps = continuous_agent, 2, 7
+    space = DesignSpace.build(
+        [{"name": f"x{i}", "type": "continuous", "low": 0, "high": 1} for i in range(dims)]
+    )
+    group, horizon = agent.group(space), agent.family.horizon
+    table = frame_reference_table(agent.card["outcome_reference"], agent.family)
+    rng = np.random.default_rng(5)
+    actions = np.zeros((horizon, agent.family.action_dim), np.float32)
+    actions[:, :dims] = rng.uniform(size=(horizon, dims))
+    standardised = rng.normal(size=horizon).astype(np.float32)
+    start = agent.planning.initial(agent.params, group, float(mode == "best_found"))
+    window = Transition(*[None] * len(Transition._fields))._replace(
+        reset=jnp.arange(horizon) == 0,
+        input_action=np.concatenate([np.zeros_like(actions[:1]), actions[:-1]]),
+        features=np.repeat(np.asarray(agent.planning.features(start))[None], horizon, 0),
+        carry=jax.tree.map(lambda c: c[None], start.carry),
+        action=actions,
+        outcome=standardised,
+        planner_value=np.zeros(horizon, np.float32),
+    )
+    alg = VariBAsED(agent.net.config, agent.family, preset("varibased", 8, 2)[1], table)
+    belief = agent.init_belief(space, 0, mode)
+    for n in range(1, steps):
+        x = actions[n - 1, :dims]
+        y = group.outcome_mean + group.outcome_std * float(standardised[n - 1])
+        belief = agent.update(space, belief, x, y)
+        padded = np.zeros_like(actions), np.zeros(horizon, np.float32)
+        padded[0][horizon - n :], padded[1][horizon - n :] = actions[:n], standardised[:n]
+        hosted = hosted_hyper(agent.planning, agent.params, table, start, (*padded, n))
+        seen = alg.reframed(window, n)
+        _, beliefs = agent.net.apply(
+            agent.params, start.carry, seen.input_action, seen.input_outcome, seen.features,
+            seen.reset, method="encode",
+        )  # fmt: skip
+        for mean in (hosted.belief.mean, beliefs.mean[n]):
+            np.testing.assert_allclose(mean, belief["mean"], rtol=1e-3, atol=1e-4)
+        np.testing.assert_allclose(hosted.features.best, belief["best"], rtol=1e-4, atol=1e-5)

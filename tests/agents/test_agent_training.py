@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from agents import outcome_scale
 from agents.networks.model import BeliefAgentNet, NetworkConfig, params_from_bytes
 from agents.training import buffer as replay
 from agents.training.acting import bandit_belief_gap
@@ -23,8 +24,14 @@ from agents.training.tasks import (
     feature_vector,
     reward_for,
 )
-from agents.training.train import CHECKPOINTS, _learning_curve, load_state, save_state
-from agents.training.varibased import VariBAsED, VariBAsEDConfig
+from agents.training.train import (
+    CHECKPOINTS,
+    _learning_curve,
+    frame_reference_table,
+    load_state,
+    save_state,
+)
+from agents.training.varibased import FRAME_TARGET_LIMIT, VariBAsED, VariBAsEDConfig
 
 GAP_BOUND = 0.17  # shipped: 0.09 (k=2) to 0.15 (k=5); the collapsed belief it replaced: 0.2
 TINY_NET = dict(features=8, state_size=4, num_layers=1, embed_widths=(16,), head_widths=(16,))
@@ -282,3 +289,45 @@ def test_decision_adds_up_atoms_that_repeat_an_arm():
     box = BeliefPlanning(None, continuous_family())
     points = jnp.array([[0.1, 0.2, 0.3, 0.4], [0.9, 0.8, 0.7, 0.6]])
     np.testing.assert_array_equal(box.decision(points, jnp.array([0.3, 0.7])), points[1])
+
+
+def test_training_in_the_hosted_frame_needs_whole_tasks_and_caps_later_outcomes():
+    """``frame_reference`` trains in the hosted data frame: only where every window is one
+    whole task (the frame is the campaign's own), and outcomes after a near-tie of the first
+    ones are capped in the loss instead of landing a thousand spreads out."""
+    family = continuous_family(priors=("fourier",), dims=(1,), horizon=6)
+    net = NetworkConfig(family.action_kind, family.action_dim, family.state_dim, **TINY_NET)
+    outcomes = np.random.default_rng(0).normal(size=(8, 6))
+    cells = [("fourier", 1, mode) for mode in ("cumulative", "best_found") for _ in range(4)]
+    reference = {"groups": outcome_scale.reference_table(outcomes, cells)}
+    table = frame_reference_table(reference, family)
+    with pytest.raises(ValueError, match="whole tasks"):
+        VariBAsED(net, family, TINY, table)
+    whole = dataclasses.replace(
+        TINY, unroll=6, burn_in=0, unroll_window=3, decode_window=4, buffer_age=1
+    )
+    alg = VariBAsED(net, family, whole, table)
+    state = alg.init(jax.random.key(0))
+    for _ in range(3):
+        state, metrics = alg.iterate(state)
+        assert all(np.isfinite(np.asarray(m)) for m in metrics)
+    window = jax.tree.map(lambda x: x[0, :6], state.buffer.data)
+    tie = window._replace(outcome=jnp.array([0.5, 0.5 + 1e-4, 3.0, 0.0, 0.0, 0.0]))
+    seen = alg.reframed(tie, 2)
+    assert float(seen.outcome[2]) == FRAME_TARGET_LIMIT
+    assert float(seen.input_outcome[3]) == FRAME_TARGET_LIMIT  # what a later step reads
+    # the value targets: Monte-Carlo returns in the frame, in cumulative mode mixed half
+    # and half (``planner_value_mix``) with the planner's value mapped into the frame
+    rows = {row["mode"]: row for row in reference["groups"]}
+    spread = window._replace(outcome=jnp.array([0.5, 1.5, 0.2, -0.3, 1.0, 0.0]))
+    for mode in ("cumulative", "best_found"):
+        features = window.features.at[:, 2].set(float(mode == "best_found"))
+        mode_window = spread._replace(features=features, planner_value=jnp.full(6, 2.0))
+        seen = alg.reframed(mode_window, 2)
+        if mode == "best_found":  # the improvements telescope to the best outcome
+            expected = max(0.0, float(jnp.max(seen.outcome)))
+        else:
+            first = np.asarray(spread.outcome[:2], float)
+            shift, scale = outcome_scale.campaign_frame(first, rows[mode], 0.0, 1.0)
+            expected = 0.5 * (2.0 - 6 * shift) / scale + 0.5 * float(jnp.sum(seen.outcome))
+        np.testing.assert_allclose(seen.value_target[0], expected, rtol=1e-4)
