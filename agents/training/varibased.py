@@ -66,8 +66,6 @@ from agents.training.tasks import (
     standardise,
 )
 
-FRAME_TARGET_LIMIT = 10.0  # reframed outcomes are capped here in the loss (``reframed``)
-
 
 @dataclass(frozen=True)
 class VariBAsEDConfig:
@@ -103,6 +101,9 @@ class VariBAsEDConfig:
     # Behaviour: with this probability a uniform action of the task's frame replaces the
     # sample of qhat*, so the belief also sees outcomes of actions the policy has given up.
     explore: float = 0.0
+    # Training in the hosted data frame (``reframed``): outcomes after the frame's ones are
+    # capped at this many reference spreads in the loss.
+    frame_target_limit: float = 10.0
 
     @property
     def window(self) -> int:
@@ -450,7 +451,7 @@ class VariBAsED:
         # What the agent saw is bounded in its frame; later outcomes are not: after two
         # near-equal outcomes (15% of campaigns have scale < 0.1 at n = 2) they land tens of
         # spreads out, and such targets would swamp the loss.
-        limit = FRAME_TARGET_LIMIT
+        limit = self.config.frame_target_limit
         outcome = jnp.clip((window.outcome - shift) / scale, -limit, limit)
         start = Features(
             jnp.array(0, jnp.int32),

@@ -31,7 +31,7 @@ from agents.training.train import (
     load_state,
     save_state,
 )
-from agents.training.varibased import FRAME_TARGET_LIMIT, VariBAsED, VariBAsEDConfig
+from agents.training.varibased import VariBAsED, VariBAsEDConfig
 
 GAP_BOUND = 0.17  # shipped: 0.09 (k=2) to 0.15 (k=5); the collapsed belief it replaced: 0.2
 TINY_NET = dict(features=8, state_size=4, num_layers=1, embed_widths=(16,), head_widths=(16,))
@@ -314,8 +314,8 @@ def test_training_in_the_hosted_frame_needs_whole_tasks_and_caps_later_outcomes(
     window = jax.tree.map(lambda x: x[0, :6], state.buffer.data)
     tie = window._replace(outcome=jnp.array([0.5, 0.5 + 1e-4, 3.0, 0.0, 0.0, 0.0]))
     seen = alg.reframed(tie, 2)
-    assert float(seen.outcome[2]) == FRAME_TARGET_LIMIT
-    assert float(seen.input_outcome[3]) == FRAME_TARGET_LIMIT  # what a later step reads
+    assert float(seen.outcome[2]) == whole.frame_target_limit
+    assert float(seen.input_outcome[3]) == whole.frame_target_limit  # what a later step reads
     # the value targets: Monte-Carlo returns in the frame, in cumulative mode mixed half
     # and half (``planner_value_mix``) with the planner's value mapped into the frame
     rows = {row["mode"]: row for row in reference["groups"]}
