@@ -221,7 +221,7 @@ def test_train_ships_the_best_held_out_evaluation(bandit_run, tmp_path, monkeypa
     monkeypatch.setattr(
         train_module, "preset", lambda agent, particles, depth: (alg.family, TINY, TINY_NET)
     )
-    monkeypatch.setattr(train_module, "VariBAsED", lambda net, family, config: alg)
+    monkeypatch.setattr(train_module, "VariBAsED", lambda net, family, config, frame: alg)
     scripted = iter([3.0, 1.0, 2.0])
     seen = []
 
