@@ -114,12 +114,15 @@ def _campaigns(planning, family, params, modes, task_keys, key, policy, frame_re
         for (group, _), t in zip(cells, tasks, strict=True)
     ]
 
-    starts, horizon = hyper, family.horizon
-    history = (
-        jnp.zeros((hyper.features.t.shape[0], horizon, family.action_dim)),
-        jnp.zeros((hyper.features.t.shape[0], horizon)),
-        jnp.array(0, jnp.int32),
-    )
+    # Acting in the data frame replays the history (left-padded) from the fresh hyper-states.
+    starts, campaigns = hyper, hyper.features.t.shape[0]
+    history = None
+    if frame_reference is not None:
+        history = (
+            jnp.zeros((campaigns, family.horizon, family.action_dim)),
+            jnp.zeros((campaigns, family.horizon)),
+            jnp.array(0, jnp.int32),
+        )
     hosted = jax.vmap(
         lambda start, actions, outcomes, count: hosted_hyper(
             planning, params, frame_reference, start, (actions, outcomes, count)
@@ -130,7 +133,7 @@ def _campaigns(planning, family, params, modes, task_keys, key, policy, frame_re
     def one_step(carry, step_key):
         hyper, env_states, history = carry
         act_key, env_key = jax.random.split(step_key)
-        action = policy(act_key, hyper if frame_reference is None else hosted(starts, *history))
+        action = policy(act_key, hyper if history is None else hosted(starts, *history))
         outcomes, values, new_states = [], [], []
         for c, (group, _) in enumerate(cells):
             mine = action[c * n : (c + 1) * n]
@@ -145,12 +148,13 @@ def _campaigns(planning, family, params, modes, task_keys, key, policy, frame_re
             values.append(jax.vmap(group.mean_outcome)(tasks[c], mine))
         outcome = jnp.concatenate(outcomes)
         absorbed = jax.vmap(planning.absorb, (None, 0, 0, 0))(params, hyper, action, outcome)
-        past_actions, past_outcomes, count = history
-        history = (
-            jnp.concatenate([past_actions[:, 1:], action[:, None]], axis=1),
-            jnp.concatenate([past_outcomes[:, 1:], outcome[:, None]], axis=1),
-            count + 1,
-        )
+        if history is not None:
+            past_actions, past_outcomes, count = history
+            history = (
+                jnp.concatenate([past_actions[:, 1:], action[:, None]], axis=1),
+                jnp.concatenate([past_outcomes[:, 1:], outcome[:, None]], axis=1),
+                count + 1,
+            )
         carry = (absorbed, new_states, history)
         return carry, (jnp.concatenate(values), outcome, action, hyper)
 

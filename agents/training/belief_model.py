@@ -87,7 +87,7 @@ class BeliefPlanning:
     # --- hyper-state transitions ------------------------------------------------------
     def initial(self, params, group: Group, best_found: jax.Array) -> HyperState:
         """The hyper-state of a fresh task: the initial carry reads an empty first input."""
-        features = initial_features(group, self.family, best_found)
+        features = initial_features(group.mask(self.family.action_dim), best_found)
         return self._encode(params, initial_carry(self.net.config), features, None, 0.0, True)
 
     def absorb(self, params, state: HyperState, action_vec, outcome) -> HyperState:

@@ -175,7 +175,7 @@ def rollout(
     features = jax.tree.map(
         lambda *x: jnp.concatenate(x),
         *[
-            jax.vmap(lambda b, g=g: initial_features(g, family, b))(
+            jax.vmap(lambda b, g=g: initial_features(g.mask(family.action_dim), b))(
                 campaigns.best_found[i * per_group : (i + 1) * per_group]
             )
             for i, g in enumerate(family.groups)

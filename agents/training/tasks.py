@@ -227,14 +227,15 @@ def family_from_json(data: dict) -> TaskFamily:
     )
 
 
-def initial_features(group: Group, family: TaskFamily, best_found: jax.Array) -> Features:
+def initial_features(mask: jax.Array, best_found: jax.Array) -> Features:
+    """The features of a fresh task whose active coordinates are ``mask`` [A]."""
     return Features(
         jnp.array(0, jnp.int32),
         jnp.array(0.0, jnp.float32),
         jnp.asarray(best_found, jnp.float32),
-        group.mask(family.action_dim),
+        jnp.asarray(mask, jnp.float32),
         jnp.array(0.0, jnp.float32),
-        jnp.zeros((family.action_dim,), jnp.float32),
+        jnp.zeros(jnp.shape(mask), jnp.float32),
     )
 
 

@@ -57,11 +57,11 @@ from agents.training import buffer as replay
 from agents.training.acting import act, data_frame
 from agents.training.belief_model import BeliefPlanning, HyperState
 from agents.training.tasks import (
-    Features,
     TaskFamily,
     advance,
     feature_mask,
     feature_vector,
+    initial_features,
     reward_for,
     standardise,
 )
@@ -453,14 +453,7 @@ class VariBAsED:
         # spreads out, and such targets would swamp the loss.
         limit = self.config.frame_target_limit
         outcome = jnp.clip((window.outcome - shift) / scale, -limit, limit)
-        start = Features(
-            jnp.array(0, jnp.int32),
-            jnp.array(0.0),
-            best_found,
-            mask,
-            jnp.array(0.0),
-            jnp.zeros_like(mask),
-        )
+        start = initial_features(mask, best_found)
 
         def step(features, observation):
             action, y = observation
