@@ -35,6 +35,7 @@ bandit belief trained with them predicted ~0.47 for every arm and history.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 from typing import Any, Literal, NamedTuple
 
 import jax
@@ -104,6 +105,13 @@ class VariBAsEDConfig:
     # Training in the hosted data frame (``reframed``): outcomes after the frame's ones are
     # capped at this many reference spreads in the loss.
     frame_target_limit: float = 10.0
+    # Global predictive: at every step, this many uniform designs of the task are also
+    # measured (never acted on) and the ELBO decodes them from the belief, weighted by
+    # ``query_coef``. On-path decoding alone fits the outcome decoder only where the agent
+    # acts: on fourier D=1, the argmax of the belief's predictive mean after 10 outcomes was
+    # 0.20 short of the optimum (median, 64 tasks), and 0.08 after a fine-tune with 8 queries.
+    query_points: int = 0
+    query_coef: float = 1.0
 
     @property
     def window(self) -> int:
@@ -136,6 +144,8 @@ class Transition(NamedTuple):
     atoms: jax.Array  # [K, A] root atoms of qhat*
     probs: jax.Array  # [K] qhat* over the atoms
     planner_value: jax.Array
+    query_action: jax.Array  # [Q, A] uniform designs of the same task (``query_points``)
+    query_outcome: jax.Array  # [Q] their standardised outcomes
     value_target: jax.Array  # filled after the segment
 
 
@@ -275,7 +285,7 @@ class VariBAsED:
 
     def _example_transition(self, streams: Streams) -> Transition:
         one = jax.tree.map(lambda x: x[0], streams.last_input)
-        k, a = self.config.particles, self.family.action_dim
+        k, a, q = self.config.particles, self.family.action_dim, self.config.query_points
         zero = jnp.zeros(())
         return Transition(
             one.reset,
@@ -291,35 +301,65 @@ class VariBAsED:
             jnp.zeros((k, a)),
             jnp.zeros((k,)),
             zero,
+            jnp.zeros((q, a)),
+            jnp.zeros((q,)),
             zero,
         )
 
     # --- acting -----------------------------------------------------------------------
+    def _uniform(self, key, mask):
+        """A uniform action of each stream's frame: mask [N, A] -> [N, A]."""
+        if self.family.action_kind == "box":
+            return jax.random.uniform(key, mask.shape) * mask
+        arms = jax.random.categorical(key, masked_logits(jnp.zeros_like(mask), mask))
+        return jax.nn.one_hot(arms, self.family.action_dim)
+
     def _explore(self, key, action_vec, mask):
         """Replace each stream's action [N, A] by a uniform one with probability ``explore``."""
-        n = action_vec.shape[0]
         coin_key, action_key = jax.random.split(key)
-        if self.family.action_kind == "box":
-            uniform = jax.random.uniform(action_key, action_vec.shape) * mask
-        else:
-            arms = jax.random.categorical(action_key, masked_logits(jnp.zeros_like(mask), mask))
-            uniform = jax.nn.one_hot(arms, self.family.action_dim)
-        replace = jax.random.bernoulli(coin_key, self.config.explore, (n, 1))
-        return jnp.where(replace, uniform, action_vec)
+        replace = jax.random.bernoulli(coin_key, self.config.explore, (action_vec.shape[0], 1))
+        return jnp.where(replace, self._uniform(action_key, mask), action_vec)
 
     def _env_step(self, key, streams: Streams, action_vec):
-        """Step every group's simulators: standardised outcomes [N] and noise-free raw ones."""
+        """Step every group's simulators: standardised outcomes [N] and the new env states."""
         n = self.config.envs_per_group
         outcomes, new_states = [], []
         for g, group in enumerate(self.family.groups):
-            actions = jax.vmap(group.env_action)(action_vec[g * n : (g + 1) * n])
             keys = jax.random.split(jax.random.fold_in(key, g), n)
-            state, timestep = jax.vmap(group.env.step)(
-                keys, streams.env_states[g], actions, streams.tasks[g]
+            state, outcome = self._measure(
+                group,
+                keys,
+                streams.env_states[g],
+                action_vec[g * n : (g + 1) * n],
+                streams.tasks[g],
             )
-            outcomes.append(standardise(group, timestep.observation[:, 0]))
+            outcomes.append(outcome)
             new_states.append(state)
         return jnp.concatenate(outcomes), tuple(new_states)
+
+    def _measure(self, group, keys, env_states, action_vec, tasks):
+        """One group's simulator step: new states and standardised outcomes [n]."""
+        actions = jax.vmap(group.env_action)(action_vec)
+        state, timestep = jax.vmap(group.env.step)(keys, env_states, actions, tasks)
+        return state, standardise(group, timestep.observation[:, 0])
+
+    def _queries(self, key, streams: Streams):
+        """``query_points`` uniform designs of every stream's task and their outcomes
+        ([N, Q, A], [N, Q]); the env states stay as they were (nothing is acted on)."""
+        n, q = self.config.envs_per_group, self.config.query_points
+        mask = streams.hyper.features.mask
+        if q == 0:
+            return jnp.zeros((mask.shape[0], 0, mask.shape[1])), jnp.zeros((mask.shape[0], 0))
+        actions = jax.vmap(self._uniform, (0, None), 1)(jax.random.split(key, q), mask)
+        outcomes = []
+        for g, group in enumerate(self.family.groups):
+            rows = slice(g * n, (g + 1) * n)
+            keys = jax.random.split(jax.random.fold_in(key, g), (q, n))
+            measure = jax.vmap(partial(self._measure, group), (0, None, 1, None), (0, 1))
+            outcomes.append(
+                measure(keys, streams.env_states[g], actions[rows], streams.tasks[g])[1]
+            )
+        return actions, jnp.concatenate(outcomes)
 
     def _advance_streams(self, params, key, streams: Streams, action_vec, outcome):
         """Absorb the outcomes; streams whose task ended restart on a fresh task."""
@@ -369,6 +409,7 @@ class VariBAsED:
             )
             action_vec, atoms, probs, value = decision
             action_vec = self._explore(explore_key, action_vec, streams.hyper.features.mask)
+            query_action, query_outcome = self._queries(jax.random.fold_in(step_key, 1), streams)
             outcome, env_states = self._env_step(env_key, streams, action_vec)
             reward = jax.vmap(reward_for)(streams.hyper.features, outcome)
             streams_after = streams._replace(env_states=env_states)
@@ -390,6 +431,8 @@ class VariBAsED:
                 atoms,
                 probs,
                 value,
+                query_action,
+                query_outcome,
                 jnp.zeros_like(value),
             )
             return new_streams, transition
@@ -452,7 +495,10 @@ class VariBAsED:
         # near-equal outcomes (15% of campaigns have scale < 0.1 at n = 2) they land tens of
         # spreads out, and such targets would swamp the loss.
         limit = self.config.frame_target_limit
-        outcome = jnp.clip((window.outcome - shift) / scale, -limit, limit)
+        outcome, query_outcome = (
+            jnp.clip((y - shift) / scale, -limit, limit)
+            for y in (window.outcome, window.query_outcome)
+        )
         start = initial_features(mask, best_found)
 
         def step(features, observation):
@@ -473,6 +519,7 @@ class VariBAsED:
         return window._replace(
             input_outcome=inputs,
             outcome=outcome,
+            query_outcome=query_outcome,
             features=vectors,
             value_target=jnp.where(best_found > 0, returns, mixed),
         )
@@ -526,12 +573,17 @@ class VariBAsED:
             same_task = task_index[decode] == task_index[p]
 
             def decoded_log_likelihood(latent):
-                def one(q):
-                    s, a = window.features[q], window.action[q]
+                def one(s, a, y):
                     y_dist = self.net.apply(params, latent, s, a, method="outcome")
-                    return self._outcome_log_prob(y_dist, window.outcome[q])
+                    return self._outcome_log_prob(y_dist, y)
 
-                return jnp.sum(jax.vmap(one)(decode) * same_task)
+                path = (window.features[decode], window.action[decode], window.outcome[decode])
+                on_path = jnp.sum(jax.vmap(one)(*path) * same_task)
+                # The uniform designs measured at p: the same task, seen from the same state.
+                queried = jax.vmap(one, (None, 0, 0))(
+                    features, window.query_action[p], window.query_outcome[p]
+                )
+                return on_path + cfg.query_coef * jnp.sum(queried)
 
             log_likelihood = jnp.mean(jax.vmap(decoded_log_likelihood)(latents))
             crossed = task_index[p] != task_index[0]

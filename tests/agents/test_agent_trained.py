@@ -251,6 +251,7 @@ def test_training_in_the_hosted_frame_sees_what_the_hosted_agent_sees(continuous
         action=actions,
         outcome=standardised,
         planner_value=np.zeros(horizon, np.float32),
+        query_outcome=np.zeros((horizon, 0), np.float32),
     )
     alg = VariBAsED(agent.net.config, agent.family, preset("varibased", 8, 2)[1], table)
     belief = agent.init_belief(space, 0, mode)

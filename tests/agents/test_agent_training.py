@@ -23,6 +23,7 @@ from agents.training.tasks import (
     feature_mask,
     feature_vector,
     reward_for,
+    standardise,
 )
 from agents.training.train import (
     CHECKPOINTS,
@@ -331,3 +332,36 @@ def test_training_in_the_hosted_frame_needs_whole_tasks_and_caps_later_outcomes(
             shift, scale = outcome_scale.campaign_frame(first, rows[mode], 0.0, 1.0)
             expected = 0.5 * (2.0 - 6 * shift) / scale + 0.5 * float(jnp.sum(seen.outcome))
         np.testing.assert_allclose(seen.value_target[0], expected, rtol=1e-4)
+
+
+def test_queries_measure_uniform_designs_of_each_streams_task_and_enter_the_elbo():
+    """``query_points`` uniform designs per step, inside each task's own box (padding
+    dimensions zero), measured on the stream's own task (the priors are noise-free here, so
+    exactly its standardised value) and decoded by the ELBO with weight ``query_coef``."""
+    family = continuous_family(priors=("fourier",), dims=(1, 2), horizon=10)
+    net = NetworkConfig(family.action_kind, family.action_dim, family.state_dim, **TINY_NET)
+    alg = VariBAsED(net, family, dataclasses.replace(TINY, query_points=5))
+    state = alg.init(jax.random.key(0))
+    actions, outcomes = alg._queries(jax.random.key(1), state.streams)
+    assert actions.shape == (alg.num_envs, 5, 2) and outcomes.shape == (alg.num_envs, 5)
+    n = TINY.envs_per_group
+    for g, group in enumerate(family.groups):
+        rows = slice(g * n, (g + 1) * n)
+        box = np.asarray(actions[rows])
+        assert np.all(box[..., group.size :] == 0) and np.all((box >= 0) & (box < 1))
+        value = jax.vmap(jax.vmap(group.mean_outcome, (None, 0)))(state.streams.tasks[g], box)
+        expected = np.asarray(standardise(group, value))
+        np.testing.assert_allclose(outcomes[rows], expected, rtol=1e-5, atol=1e-5)
+    for _ in range(3):
+        state, metrics = alg.iterate(state)
+    assert state.buffer.data.query_action.shape[-2:] == (5, 2)
+    windows = replay.sample_windows(
+        state.buffer, jax.random.key(2), TINY.batch_windows, TINY.window
+    )
+    likelihoods = []
+    for coef in (0.0, 1.0):
+        config = dataclasses.replace(TINY, query_points=5, query_coef=coef)
+        weighted = VariBAsED(net, family, config)
+        likelihoods.append(weighted.batch_loss(state.params, jax.random.key(3), windows)[1][2])
+    # the queried outcomes add their (negative) log-likelihood to the decoded one
+    assert float(likelihoods[1]) < float(likelihoods[0])
