@@ -94,6 +94,8 @@ def train(
     minutes: float = typer.Option(30.0, help="wall-clock limit"),
     particles: int = typer.Option(16, help="planner particles while acting (VariBAsED)"),
     depth: int = typer.Option(2, help="planner depth while acting (VariBAsED)"),
+    eval_every: int = typer.Option(20, help="iterations between held-out evaluations (VariBAsED)"),
+    eval_tasks: int = typer.Option(32, help="held-out tasks per cell and mode (VariBAsED)"),
     resume: bool = typer.Option(False, help="continue from the saved training state"),
     init_from: Path | None = typer.Option(
         None, help="start from this checkpoint's parameters (fine-tuning; VariBAsED)"
@@ -122,6 +124,8 @@ def train(
         minutes=minutes,
         particles=particles,
         depth=depth,
+        eval_every=eval_every,
+        eval_tasks=eval_tasks,
         resume=resume,
         init_from=init_from,
         learning_rate=learning_rate,

@@ -93,6 +93,8 @@ def preset(agent: str, particles: int, depth: int) -> tuple[TaskFamily, VariBAsE
         # summary must pair each design with its outcome), a small KL weight, a down-weighted
         # value loss (returns reach tens of standardised units) and 10% uniform designs. The
         # KL weight is 10x the bandit's: a Gaussian outcome carries more per step than a coin.
+        # Eight uniform designs per step are decoded too, so the belief predicts the whole box
+        # and not only where the agent acts (``VariBAsEDConfig.query_points``).
         config = VariBAsEDConfig(
             envs_per_group=8,
             unroll=20,
@@ -107,6 +109,7 @@ def preset(agent: str, particles: int, depth: int) -> tuple[TaskFamily, VariBAsE
             value_coef=0.05,
             kl_coef=1e-3,
             explore=0.1,
+            query_points=8,
         )
         return continuous_family(), config, CPU_NETWORK | {"mix_widths": (64,)}
     raise ValueError(f"no training preset for agent {agent!r}; known: varibased, varibased-bandit")
