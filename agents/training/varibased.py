@@ -30,6 +30,10 @@ state (step, best so far, mode, mask) is task-independent and advanced exactly b
 carries information about ``M``. Decoding them only added gradient noise into the belief
 (the deterministic state term, with its log-std at the clip floor, dominated the loss); the
 bandit belief trained with them predicted ~0.47 for every arm and history.
+
+Beyond Eq. 4.11, with ``query_points`` > 0 the ELBO also decodes, at every position, that
+many uniform designs of the same task measured when the agent acted there (weight
+``query_coef``), so the belief predicts the whole design space and not only the agent's path.
 """
 
 from __future__ import annotations
