@@ -93,8 +93,8 @@ def preset(agent: str, particles: int, depth: int) -> tuple[TaskFamily, VariBAsE
         # summary must pair each design with its outcome), a small KL weight, a down-weighted
         # value loss (returns reach tens of standardised units) and 10% uniform designs. The
         # KL weight is 10x the bandit's: a Gaussian outcome carries more per step than a coin.
-        # Eight uniform designs per step are decoded too, so the belief predicts the whole box
-        # and not only where the agent acts (``VariBAsEDConfig.query_points``).
+        # Eight uniform designs per step are decoded too (``VariBAsEDConfig.query_points``), as
+        # in the fine-tune that made the shipped checkpoint.
         config = VariBAsEDConfig(
             envs_per_group=8,
             unroll=20,

@@ -112,8 +112,8 @@ class VariBAsEDConfig:
     # Global predictive: at every step, this many uniform designs of the task are also
     # measured (never acted on) and the ELBO decodes them from the belief, weighted by
     # ``query_coef``. On-path decoding alone fits the outcome decoder only where the agent
-    # acts: on fourier D=1, the argmax of the belief's predictive mean after 10 outcomes was
-    # 0.20 short of the optimum (median, 64 tasks), and 0.08 after a fine-tune with 8 queries.
+    # acts. The shipped varibased was fine-tuned with 8; a control fine-tune without them
+    # reached the same held-out regret at the same iterations, so their own effect is open.
     query_points: int = 0
     query_coef: float = 1.0
 
