@@ -112,8 +112,8 @@ class VariBAsEDConfig:
     # Global predictive: at every step, this many uniform designs of the task are also
     # measured (never acted on) and the ELBO decodes them from the belief, weighted by
     # ``query_coef``. On-path decoding alone fits the outcome decoder only where the agent
-    # acts. The shipped varibased was fine-tuned with 8; a control fine-tune without them
-    # reached the same held-out regret at the same iterations, so their own effect is open.
+    # acts. The shipped varibased was fine-tuned with 8: held-out regret 26.0 on average at
+    # iterations 2000-3250, against 27.1 for the same fine-tune without them (one seed each).
     query_points: int = 0
     query_coef: float = 1.0
 
