@@ -33,7 +33,8 @@ bandit belief trained with them predicted ~0.47 for every arm and history.
 
 Beyond Eq. 4.11, with ``query_points`` > 0 the ELBO also decodes, at every position, that
 many uniform designs of the same task measured when the agent acted there (weight
-``query_coef``), so the belief predicts the whole design space and not only the agent's path.
+``query_coef``), so the belief is fitted across the design space and not only on the agent's
+path.
 """
 
 from __future__ import annotations
