@@ -109,16 +109,27 @@ def setup_of(campaign: Campaign) -> Setup:
 # --- reading -----------------------------------------------------------------------------
 
 
-def _find(session: Session, campaign_id: str, project_id: str | None, lock: bool) -> Campaign:
-    stmt = select(Campaign).where(Campaign.id == campaign_id)
+def _campaign_row(
+    session: Session, stmt: Select, campaign_id: str, project_id: str | None, lock: bool
+) -> Row:
+    """The row of ``stmt`` (a select of the campaign first) for this campaign, in this
+    project if given; 404 if none."""
+    stmt = stmt.where(Campaign.id == campaign_id)
     if project_id is not None:
         stmt = stmt.where(Campaign.project_id == project_id)
     if lock:
         stmt = stmt.with_for_update()
-    campaign = session.scalars(stmt).one_or_none()
-    if campaign is None:
+    row = session.execute(stmt).one_or_none()
+    if row is None:
         raise Problem(404, "campaign-not-found", f"no campaign {campaign_id!r}")
-    return campaign
+    return row
+
+
+_CAMPAIGN = select(Campaign)
+
+
+def _find(session: Session, campaign_id: str, project_id: str | None, lock: bool) -> Campaign:
+    return _campaign_row(session, _CAMPAIGN, campaign_id, project_id, lock)[0]
 
 
 def scope_of(principal: Principal) -> str | None:
@@ -130,11 +141,49 @@ def visible(session: Session, principal: Principal, campaign_id: str) -> Campaig
     return _find(session, campaign_id, scope_of(principal), lock=False)
 
 
+def _refuse_archived(campaign: Campaign) -> None:
+    if campaign.archived:
+        raise Problem(409, "campaign-archived", f"campaign {campaign.id!r} is archived")
+
+
 def writable(session: Session, campaign_id: str, project_id: str | None) -> Campaign:
     campaign = _find(session, campaign_id, project_id, lock=True)
-    if campaign.archived:
-        raise Problem(409, "campaign-archived", f"campaign {campaign_id!r} is archived")
+    _refuse_archived(campaign)
     return campaign
+
+
+@dataclass(frozen=True)
+class CampaignState:
+    """A campaign with what planning and ingestion read beside it."""
+
+    campaign: Campaign
+    snapshot: BeliefSnapshot | None
+    last_number: int  # of its experiments, 0 before the first
+
+
+_LAST_NUMBER = (
+    select(func.coalesce(func.max(Experiment.number), 0))
+    .where(Experiment.campaign_id == Campaign.id)
+    .scalar_subquery()
+)
+_STATE = select(Campaign, BeliefSnapshot, _LAST_NUMBER).outerjoin(
+    BeliefSnapshot, BeliefSnapshot.campaign_id == Campaign.id
+)
+
+
+def campaign_state(
+    session: Session, campaign_id: str, project_id: str | None, *, for_write: bool
+) -> CampaignState:
+    """The three in one statement: as round trips of their own they cost a third of a
+    proposal's database time. ``for_write`` first locks the campaign, in a statement of its
+    own (on PostgreSQL a statement reads as of its start, before any wait for the lock),
+    and refuses an archived one."""
+    if for_write:
+        writable(session, campaign_id, project_id)
+    campaign, snapshot, last_number = _campaign_row(
+        session, _STATE, campaign_id, project_id, lock=False
+    )
+    return CampaignState(campaign, snapshot, last_number)
 
 
 def experiment_out(e: Experiment | Row | dict[str, Any]) -> dict[str, Any]:
@@ -312,9 +361,13 @@ def rebuild_belief(session: Session, campaign: Campaign, setup: Setup) -> tuple[
     return belief, step, seq
 
 
-def load_belief(session: Session, campaign: Campaign, setup: Setup) -> tuple[Belief, int, int]:
-    """The snapshot, or a replay of the log when the agent's version changed since."""
-    snapshot = session.get(BeliefSnapshot, campaign.id)
+def load_belief(
+    session: Session, campaign: Campaign, setup: Setup, snapshot: BeliefSnapshot | None = None
+) -> tuple[Belief, int, int]:
+    """The snapshot (read here unless given), or a replay of the log when the agent's
+    version changed since."""
+    if snapshot is None:
+        snapshot = session.get(BeliefSnapshot, campaign.id)
     if snapshot is not None and snapshot.agent_version == setup.agent.version:
         return loads_belief(snapshot.belief), snapshot.step, snapshot.seq
     return rebuild_belief(session, campaign, setup)
@@ -474,6 +527,7 @@ class PlanningInputs:
     belief: Belief
     pending: np.ndarray  # [P, frame_dim]
     excluded: np.ndarray | None  # [N] for pools
+    last_number: int  # still the last experiment's number when the version is unchanged
 
 
 def _encode(space: DesignSpace, parameters: dict[str, Any], where: str) -> np.ndarray:
@@ -483,8 +537,9 @@ def _encode(space: DesignSpace, parameters: dict[str, Any], where: str) -> np.nd
         raise Problem(422, "invalid-parameters", str(err), field=err.field) from None
 
 
-def _planning_inputs(session: Session, campaign: Campaign, setup: Setup) -> PlanningInputs:
-    current, _, _ = load_belief(session, campaign, setup)
+def _planning_inputs(session: Session, state: CampaignState, setup: Setup) -> PlanningInputs:
+    campaign = state.campaign
+    current, _, _ = load_belief(session, campaign, setup, state.snapshot)
     space = setup.space
     pending = session.scalars(
         select(Experiment.parameters)
@@ -507,7 +562,7 @@ def _planning_inputs(session: Session, campaign: Campaign, setup: Setup) -> Plan
             )
         ).all()
         excluded[np.asarray(used, dtype=int)] = True
-    return PlanningInputs(current, frames, excluded)
+    return PlanningInputs(current, frames, excluded, state.last_number)
 
 
 def _plan(campaign: Campaign, setup: Setup, inputs: PlanningInputs, request: ProposalRequest):
@@ -539,13 +594,6 @@ def _plan(campaign: Campaign, setup: Setup, inputs: PlanningInputs, request: Pro
     )
 
 
-def _next_number(session: Session, campaign_id: str) -> int:
-    last = session.scalar(
-        select(func.max(Experiment.number)).where(Experiment.campaign_id == campaign_id)
-    )
-    return (last or 0) + 1
-
-
 _INSERT_EXPERIMENTS = insert(Experiment.__table__)
 
 
@@ -554,12 +602,12 @@ def _write_proposal(
     campaign_id: str,
     setup: Setup,
     proposal: Proposal,
+    number: int,
     proposed_by: str,
     job_id: str | None,
 ) -> list[dict[str, Any]]:
-    """The proposed experiments' rows, inserted with one Core statement (the ORM's unit of
-    work cost more than the insert itself)."""
-    number = _next_number(session, campaign_id)
+    """The proposed experiments' rows, numbered from ``number``, inserted with one Core
+    statement (the ORM's unit of work cost more than the insert itself)."""
     space = setup.space
     now = utcnow()
     rows = []
@@ -599,28 +647,32 @@ def propose(
     job_id: str | None = None,
     claim: Claim | None = None,
 ) -> dict[str, Any]:
-    """Plan outside the lock, then write under it; if another writer bumped the version
-    meanwhile, plan again under the lock (so no pending slot is handed out twice)."""
+    """Plan outside the lock, then write under it. The bump finds the version read only if
+    no writer came in between, so what was read (the pending experiments, the last number)
+    still holds; otherwise plan again under the lock (no pending slot is handed out twice)."""
     with executor.arriving(), db.read() as session:
         if claim:
             claim.check(session)
-        campaign = _find(session, campaign_id, project_id, lock=False)
+        state = campaign_state(session, campaign_id, project_id, for_write=False)
+        campaign = state.campaign
         setup = setup_of(campaign)
         seen = campaign.version
-        inputs = _planning_inputs(session, campaign, setup)
+        inputs = _planning_inputs(session, state, setup)
     proposal = _plan(campaign, setup, inputs, request)
     with db.write() as session:
         version = bump_where(session, campaign_id, version=seen)
         if version is None:  # another writer came first (or archived it): plan again
-            campaign = writable(session, campaign_id, project_id)
-            proposal = _plan(campaign, setup, _planning_inputs(session, campaign, setup), request)
-            version = bump(campaign)
+            state = campaign_state(session, campaign_id, project_id, for_write=True)
+            inputs = _planning_inputs(session, state, setup)
+            proposal = _plan(state.campaign, setup, inputs, request)
+            version = bump(state.campaign)
         job = None
         if job_id is not None:
             job = session.get(Job, job_id, with_for_update=True)
             if job is None or job.status != "running":
                 raise JobGone(job_id)
-        rows = _write_proposal(session, campaign_id, setup, proposal, proposed_by, job_id)
+        number = inputs.last_number + 1
+        rows = _write_proposal(session, campaign_id, setup, proposal, number, proposed_by, job_id)
         out = {"experiments": [experiment_out(e) for e in rows], "version": version}
         if job is not None:
             job.status, job.result, job.finished_at = "succeeded", out, utcnow()
@@ -708,13 +760,14 @@ def observe(
     """Results in any order; unsolicited ones become completed experiments. The log append
     and the new belief snapshot commit together."""
     with db.write() as session:
-        campaign = writable(session, campaign_id, scope_of(principal))
+        state = campaign_state(session, campaign_id, scope_of(principal), for_write=True)
+        campaign = state.campaign
         if claim:
             claim.check(session)
         setup = setup_of(campaign)
         checked = _check_observations(session, campaign, setup, items)
-        current, step, seq = load_belief(session, campaign, setup)
-        number = _next_number(session, campaign.id)
+        current, step, seq = load_belief(session, campaign, setup, state.snapshot)
+        number = state.last_number + 1
         now = utcnow()
         acks, diag = [], None
         for c in checked:
