@@ -41,12 +41,8 @@ _bearer = HTTPBearer(auto_error=False, description="an API key: `Authorization: 
 # argon2, goes to the pool.
 
 
-async def get_principal(
-    request: Request,
-    runtime: RuntimeDep,
-    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
-) -> Principal:
-    token = credentials.credentials if credentials else None
+async def _principal(request: Request, token: str | None) -> Principal:
+    runtime = request.app.state.runtime
     _admit(request, runtime)
     principal = runtime.auth.remembered(token) if token else None
     if principal is None and token:
@@ -90,7 +86,12 @@ def _accepted(request: Request, runtime: Runtime, principal: Principal | None) -
 
 
 def require(scope: str) -> Callable[..., Awaitable[Principal]]:
-    async def check(principal: Annotated[Principal, Depends(get_principal)]) -> Principal:
+    # One dependency level, not three: each costs FastAPI a dependency solve per request.
+    async def check(
+        request: Request,
+        credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
+    ) -> Principal:
+        principal = await _principal(request, credentials.credentials if credentials else None)
         if not principal.allows(scope):
             raise Problem(403, "missing-scope", f"this key lacks the {scope!r} scope")
         return principal
