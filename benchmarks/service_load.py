@@ -7,17 +7,20 @@ start with and without the persistent compilation cache, against a real ``basil 
 - Load: 1, 8 and 32 concurrent clients, each on its own campaign (a 2-D box holding ten
   observations), each sending single proposals back to back and cancelling each proposed
   experiment (so every request plans the same shape); p50/p99 of the proposal requests and
-  throughput (proposals per second of wall time, cancels included). The server is restarted
-  with ``BASIL_MERGE_PROPOSALS`` off and on; each time the load waits until the server's
-  warm-up is done (``basil_warm_up_running`` is 0), and a warm-up round of requests
-  precedes every measurement. Each row also gives, per proposal (its cancel included), the
-  server process's CPU time and the planner's wall time, and the share of the run the
-  planner was busy: merging can only shrink the planner's part of a proposal's cost.
+  throughput (proposals per second of wall time, cancels included). Two servers run side by
+  side, ``BASIL_MERGE_PROPOSALS`` off and on; the load waits until both have warmed up
+  (``basil_warm_up_running`` is 0), a warm-up round of requests precedes the measurements,
+  and then ``--rounds`` rounds alternate between the two servers (who goes first alternates
+  too), so a slow spell of this shared machine falls on both: each row gives the medians
+  over its rounds, and their throughputs. Each row also gives, per proposal (its cancel
+  included), the server process's CPU time and the planner's wall time, and the share of
+  the run the planner was busy: merging can only shrink the planner's part of a proposal's cost.
 - Arrivals (``--rates``): the same 32 campaigns, but as a lab sends them: each campaign's
   proposals arrive at Poisson times (open loop) at a total rate of R per second, whether or
   not earlier answers have come back. Latency counts from the scheduled arrival, so a
   request that waits for its campaign's previous one is charged the wait (no coordinated
-  omission). Each rate runs ``--arrival-seconds``; both merging settings, same arrivals.
+  omission). Each rate runs ``--arrival-seconds``; both merging settings, same arrivals, one
+  after the other.
 - Ceiling: the same 32-client load with the ``random`` agent, whose proposals need next to
   no planning: the throughput of the HTTP and database path alone. Its ratio to the agent's
   throughput without merging bounds what merging (or any planner speed-up) can gain here.
@@ -65,6 +68,8 @@ OBJECTIVE = {"name": "y", "goal": "maximize"}
 CONCURRENCY = (1, 8, 32)
 TARGETS = {"p99_ms_32": 150.0, "throughput_ratio_32": 2.0}
 CEILING_AGENT = "random"
+MERGE_SETTINGS = (False, True)
+ROUNDS = 3  # load rounds per setting and client count; each row gives their medians
 
 
 def _percentiles(seconds: list[float]) -> dict[str, float]:
@@ -212,29 +217,57 @@ def _arrivals(server: ServerProcess, campaigns: list[str], rate: float, seconds:
             **_percentiles([s for client_s in latencies for s in client_s])}
 
 
+def _median_row(rounds: list[dict]) -> dict:
+    """Per field, the median over the rounds of one setting (None stays None); the rounds'
+    throughputs are kept too."""
+    row = {}
+    for key, value in rounds[0].items():
+        values = [r[key] for r in rounds]
+        same = value is None or all(v == value for v in values)
+        row[key] = value if same else float(np.median(values))
+    return {**row, "rounds_per_s": [r["per_s"] for r in rounds]}
+
+
 def load_runs(root: Path, agent: str, repeats: int, rates: list[float], arrival_seconds: float,
               console: Console, particles: int | None = None,
               database_url: str | None = None,
-              api_workers: int = 1) -> tuple[list[dict], list[dict]]:
-    data_dir = root / "load"
+              api_workers: int = 1, rounds: int = ROUNDS) -> tuple[list[dict], list[dict]]:
+    """Both servers (merging off and on) run side by side, and the load alternates between
+    them round by round, so that a slow spell of this shared machine falls on both."""
     rows, arrival_rows = [], []
-    for merge in (False, True):
-        env = {"BASIL_MERGE_PROPOSALS": str(merge).lower(), "BASIL_WARM_UP": "true"}
-        with ServerProcess(data_dir, database_url, env=env, api_workers=api_workers) as server:
+    with contextlib.ExitStack() as stack:
+        servers = {}
+        for merge in MERGE_SETTINGS:
+            env = {"BASIL_MERGE_PROPOSALS": str(merge).lower(), "BASIL_WARM_UP": "true"}
+            servers[merge] = stack.enter_context(ServerProcess(
+                root / f"load-merge-{merge}", database_url, env=env, api_workers=api_workers))
+        campaigns = {}
+        for merge, server in servers.items():
             console.log(f"merge={merge}: warm-up took {server.wait_for_warm_up():.1f} s more")
             with BasilClient(server.base_url, server.admin_key, timeout=120.0) as admin:
+                # On PostgreSQL the two share the database: the first one's campaigns serve.
                 existing = [c["id"] for c in admin.iter_campaigns()]
-                campaigns = existing or [_seeded_campaign(admin, agent, s, particles)
-                                         for s in range(max(CONCURRENCY))]
-            for clients in CONCURRENCY:
-                _load(server, campaigns[:clients], 3)  # warm-up: compiles this batch size
-                row = {"merge": merge, **_load(server, campaigns[:clients], repeats)}
+                campaigns[merge] = existing or [_seeded_campaign(admin, agent, s, particles)
+                                                for s in range(max(CONCURRENCY))]
+        for clients in CONCURRENCY:
+            for merge, server in servers.items():
+                _load(server, campaigns[merge][:clients], 3)  # warm-up: compiles this batch
+            measured: dict[bool, list[dict]] = {merge: [] for merge in servers}
+            for index in range(rounds):
+                for merge in MERGE_SETTINGS[::(-1) ** index]:  # alternate who goes first
+                    measured[merge].append(
+                        _load(servers[merge], campaigns[merge][:clients], repeats))
+            for merge in MERGE_SETTINGS:
+                row = {"merge": merge, **_median_row(measured[merge])}
                 console.log(row)
                 rows.append(row)
-            for rate in rates:
-                row = {"merge": merge, **_arrivals(server, campaigns, rate, arrival_seconds)}
+        for index, rate in enumerate(rates):
+            for merge in MERGE_SETTINGS[::(-1) ** index]:
+                row = {"merge": merge, **_arrivals(servers[merge], campaigns[merge], rate,
+                                                   arrival_seconds)}
                 console.log(row)
                 arrival_rows.append(row)
+    arrival_rows.sort(key=lambda r: (r["merge"], r["rate"]))
     return rows, arrival_rows
 
 
@@ -292,6 +325,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", type=Path, required=True)
     parser.add_argument("--repeats", type=int, default=10, help="proposals per client")
+    parser.add_argument("--rounds", type=int, default=ROUNDS,
+                        help="alternating load rounds per setting (medians reported)")
     parser.add_argument("--agent", default="gp-ei")
     parser.add_argument("--rates", default="8,16,32",
                         help="open-loop total arrival rates, proposals/s ('' for none)")
@@ -316,7 +351,7 @@ def main() -> None:
         root = Path(tmp)
         rows, arrival_rows = load_runs(root, args.agent, args.repeats, rates,
                                        args.arrival_seconds, console, args.particles,
-                                       database_url, args.api_workers)
+                                       database_url, args.api_workers, args.rounds)
         ceiling = ceiling_run(root, args.repeats, console, database_url, args.api_workers)
         cold = cold_start(root, args.agent)
     ratios = summarise(rows)
