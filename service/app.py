@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import sys
 
 from fastapi import FastAPI, Response
 from fastapi.middleware.cors import CORSMiddleware
@@ -35,7 +34,6 @@ def create_app(settings: Settings | None = None, *, migrate: bool = True) -> Fas
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
-        sys.setswitchinterval(settings.gil_switch_interval_s)  # process-wide, as the GIL is
         if migrate:
             upgrade(settings.url)
         runtime = app.state.runtime = _runtime(settings)

@@ -41,13 +41,6 @@ class Settings(BaseSettings):
         "(off by default: on CPU it did not pay, see benchmarks/service_load.py)",
     )
     warm_up: bool = Field(True, description="compile the hosted agents' planners at start")
-    gil_switch_interval_s: float = Field(
-        0.0005,
-        gt=0,
-        description="how long a thread waits before it asks for Python's GIL (CPython: 5 ms); "
-        "short, so the planner thread, which gives the GIL up around every planner call, "
-        "gets it back soon from busy request threads",
-    )
     log_level: str = "info"
 
     @field_validator("database_url")

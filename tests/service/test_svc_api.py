@@ -2,15 +2,12 @@
 
 from __future__ import annotations
 
-import sys
 import time
 
 import pytest
-from fastapi.testclient import TestClient
 from sqlalchemy import func, select
 
 from service import campaigns, idempotency
-from service.app import create_app
 from service.models import BeliefSnapshot, Experiment, IdempotencyRecord, Observation
 from service.schemas import ProposalRequest
 from service.security import ENV_ADMIN_ID
@@ -448,12 +445,3 @@ def test_admin_key_is_generated_once_printed_and_stored_hashed(database_url, tmp
         assert (
             second.get("/v1/agents", headers={"Authorization": f"Bearer {key}"}).status_code == 200
         )
-
-
-def test_the_server_sets_the_gil_switch_interval_it_is_configured_with(settings):
-    before = sys.getswitchinterval()
-    try:
-        with TestClient(create_app(settings.model_copy(update={"gil_switch_interval_s": 0.002}))):
-            assert sys.getswitchinterval() == pytest.approx(0.002)
-    finally:
-        sys.setswitchinterval(before)
