@@ -174,10 +174,10 @@ _STATE = select(Campaign, BeliefSnapshot, _LAST_NUMBER).outerjoin(
 def campaign_state(
     session: Session, campaign_id: str, project_id: str | None, *, for_write: bool
 ) -> CampaignState:
-    """The three in one statement: as round trips of their own they cost a third of a
-    proposal's database time. ``for_write`` first locks the campaign, in a statement of its
-    own (on PostgreSQL a statement reads as of its start, before any wait for the lock),
-    and refuses an archived one."""
+    """The three in one statement: as three round trips they took 30% of a proposal's time
+    on its request thread. ``for_write`` first locks the campaign, in a statement of its own
+    (on PostgreSQL a statement reads as of its start, before any wait for the lock), and
+    refuses an archived one."""
     if for_write:
         writable(session, campaign_id, project_id)
     campaign, snapshot, last_number = _campaign_row(

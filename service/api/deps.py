@@ -86,7 +86,8 @@ def _accepted(request: Request, runtime: Runtime, principal: Principal | None) -
 
 
 def require(scope: str) -> Callable[..., Awaitable[Principal]]:
-    # One dependency level, not three: each costs FastAPI a dependency solve per request.
+    # It reads the credentials and the runtime itself: FastAPI solves each dependency per
+    # request, and a get_principal and get_runtime under it were two solves more.
     async def check(
         request: Request,
         credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
