@@ -7,6 +7,7 @@ changes nothing."""
 
 from __future__ import annotations
 
+import functools
 import secrets
 import threading
 from collections.abc import Sequence
@@ -109,17 +110,25 @@ def setup_of(campaign: Campaign) -> Setup:
 # --- reading -----------------------------------------------------------------------------
 
 
+@functools.cache
+def _for_campaign(stmt: Select, by_project: bool, lock: bool) -> Select:
+    """``stmt`` for one campaign (``:campaign``), in one project (``:project``) if asked.
+    Built once per shape, like ``db.bump_where``'s: building a ``where`` and its cache key
+    on every call cost a tenth of a proposal's time on its request thread."""
+    stmt = stmt.where(Campaign.id == bindparam("campaign"))
+    if by_project:
+        stmt = stmt.where(Campaign.project_id == bindparam("project"))
+    return stmt.with_for_update() if lock else stmt
+
+
 def _campaign_row(
     session: Session, stmt: Select, campaign_id: str, project_id: str | None, lock: bool
 ) -> Row:
     """The row of ``stmt`` (a select of the campaign first) for this campaign, in this
     project if given; 404 if none."""
-    stmt = stmt.where(Campaign.id == campaign_id)
-    if project_id is not None:
-        stmt = stmt.where(Campaign.project_id == project_id)
-    if lock:
-        stmt = stmt.with_for_update()
-    row = session.execute(stmt).one_or_none()
+    by_project = project_id is not None
+    parameters = {"campaign": campaign_id} | ({"project": project_id} if by_project else {})
+    row = session.execute(_for_campaign(stmt, by_project, lock), parameters).one_or_none()
     if row is None:
         raise Problem(404, "campaign-not-found", f"no campaign {campaign_id!r}")
     return row
@@ -169,6 +178,13 @@ _LAST_NUMBER = (
 _STATE = select(Campaign, BeliefSnapshot, _LAST_NUMBER).outerjoin(
     BeliefSnapshot, BeliefSnapshot.campaign_id == Campaign.id
 )
+# The same without the campaign's columns, for a campaign already read (and locked).
+_BESIDE = (
+    select(BeliefSnapshot, _LAST_NUMBER)
+    .select_from(Campaign)
+    .outerjoin(BeliefSnapshot, BeliefSnapshot.campaign_id == Campaign.id)
+    .where(Campaign.id == bindparam("campaign"))
+)
 
 
 def campaign_state(
@@ -177,9 +193,11 @@ def campaign_state(
     """The three in one statement: as three round trips they took 30% of a proposal's time
     on its request thread. ``for_write`` first locks the campaign, in a statement of its own
     (on PostgreSQL a statement reads as of its start, before any wait for the lock), and
-    refuses an archived one."""
+    refuses an archived one; the second statement then reads only what is beside it."""
     if for_write:
-        writable(session, campaign_id, project_id)
+        campaign = writable(session, campaign_id, project_id)
+        snapshot, last_number = session.execute(_BESIDE, {"campaign": campaign_id}).one()
+        return CampaignState(campaign, snapshot, last_number)
     campaign, snapshot, last_number = _campaign_row(
         session, _STATE, campaign_id, project_id, lock=False
     )
@@ -537,15 +555,23 @@ def _encode(space: DesignSpace, parameters: dict[str, Any], where: str) -> np.nd
         raise Problem(422, "invalid-parameters", str(err), field=err.field) from None
 
 
+_PENDING = (
+    select(Experiment.parameters)
+    .where(Experiment.campaign_id == bindparam("campaign"), Experiment.status == "pending")
+    .order_by(Experiment.number)
+)
+_USED_CANDIDATES = select(Experiment.candidate_index).where(
+    Experiment.campaign_id == bindparam("campaign"),
+    Experiment.status.in_(("pending", *MEASURED)),
+    Experiment.candidate_index.is_not(None),
+)
+
+
 def _planning_inputs(session: Session, state: CampaignState, setup: Setup) -> PlanningInputs:
     campaign = state.campaign
     current, _, _ = load_belief(session, campaign, setup, state.snapshot)
     space = setup.space
-    pending = session.scalars(
-        select(Experiment.parameters)
-        .where(Experiment.campaign_id == campaign.id, Experiment.status == "pending")
-        .order_by(Experiment.number)
-    ).all()
+    pending = session.scalars(_PENDING, {"campaign": campaign.id}).all()
     frames = (
         np.stack([space.encode(p) for p in pending])
         if pending
@@ -554,13 +580,7 @@ def _planning_inputs(session: Session, state: CampaignState, setup: Setup) -> Pl
     excluded = None
     if space.is_pool:
         excluded = np.zeros(len(space.pool), dtype=bool)
-        used = session.scalars(
-            select(Experiment.candidate_index).where(
-                Experiment.campaign_id == campaign.id,
-                Experiment.status.in_(("pending", *MEASURED)),
-                Experiment.candidate_index.is_not(None),
-            )
-        ).all()
+        used = session.scalars(_USED_CANDIDATES, {"campaign": campaign.id}).all()
         excluded[np.asarray(used, dtype=int)] = True
     return PlanningInputs(current, frames, excluded, state.last_number)
 
