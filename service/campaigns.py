@@ -716,6 +716,12 @@ def _pool_index(space: DesignSpace, frame: np.ndarray) -> int | None:
     return int(hits[0]) if len(hits) else None
 
 
+_EXPERIMENTS_BY_ID = select(Experiment).where(
+    Experiment.campaign_id == bindparam("campaign"),
+    Experiment.id.in_(bindparam("ids", expanding=True)),
+)
+
+
 def _check_observations(
     session: Session, campaign: Campaign, setup: Setup, items: list[ObservationItem]
 ) -> list[_Checked]:
@@ -735,14 +741,8 @@ def _check_observations(
     found: dict[str, Experiment] = {}
     for start in range(0, len(ids), _IN_CHUNK):
         chunk = ids[start : start + _IN_CHUNK]
-        found.update(
-            (e.id, e)
-            for e in session.scalars(
-                select(Experiment).where(
-                    Experiment.campaign_id == campaign.id, Experiment.id.in_(chunk)
-                )
-            )
-        )
+        chosen = session.scalars(_EXPERIMENTS_BY_ID, {"campaign": campaign.id, "ids": chunk})
+        found.update((e.id, e) for e in chosen)
     checked = []
     for i, it in enumerate(items):
         where = f"observations[{i}]"
