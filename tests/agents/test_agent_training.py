@@ -362,6 +362,7 @@ def test_queries_measure_uniform_designs_of_each_streams_task_and_enter_the_elbo
     for coef in (0.0, 1.0):
         config = dataclasses.replace(TINY, query_points=5, query_coef=coef)
         weighted = VariBAsED(net, family, config)
-        likelihoods.append(weighted.batch_loss(state.params, jax.random.key(3), windows)[1][2])
+        loss = jax.jit(weighted.batch_loss)  # compiled: run eagerly it took 20 s on 2 cores
+        likelihoods.append(loss(state.params, jax.random.key(3), windows)[1][2])
     # the queried outcomes add their (negative) log-likelihood to the decoded one
     assert float(likelihoods[1]) < float(likelihoods[0])
