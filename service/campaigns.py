@@ -112,9 +112,10 @@ def setup_of(campaign: Campaign) -> Setup:
 
 @functools.cache
 def _for_campaign(stmt: Select, by_project: bool, lock: bool) -> Select:
-    """``stmt`` for one campaign (``:campaign``), in one project (``:project``) if asked.
-    Built once per shape, like ``db.bump_where``'s: building a ``where`` and its cache key
-    on every call cost a tenth of a proposal's time on its request thread."""
+    """``stmt`` (a module constant) for one campaign (``:campaign``), in one project
+    (``:project``) if asked. Built once per shape, like ``db.bump_where``'s: building the
+    ``where`` clauses and their cache keys on every call was a fifth of a propose+cancel
+    cycle's CPU on its request thread."""
     stmt = stmt.where(Campaign.id == bindparam("campaign"))
     if by_project:
         stmt = stmt.where(Campaign.project_id == bindparam("project"))
