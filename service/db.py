@@ -4,6 +4,7 @@ PostgreSQL) and bumps its version."""
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import functools
 import threading
@@ -49,6 +50,45 @@ def make_engine(url: str) -> Engine:
     return engine
 
 
+_HANDED_OVER = -1  # owner between a release and the next waiter's wake-up (no thread has it)
+
+
+class FifoLock:
+    """A reentrant lock that its waiters get in the order they asked for it."""
+
+    def __init__(self) -> None:
+        self._guard = threading.Lock()
+        self._waiters: collections.deque[threading.Lock] = collections.deque()
+        self._owner: int | None = None
+        self._depth = 0
+
+    def __enter__(self) -> None:
+        me = threading.get_ident()
+        with self._guard:
+            if self._owner == me:
+                self._depth += 1
+                return
+            if self._owner is None:
+                self._owner, self._depth = me, 1
+                return
+            turn = threading.Lock()
+            turn.acquire()
+            self._waiters.append(turn)
+        turn.acquire()  # the holder releases it when handing the lock over to us
+        self._owner, self._depth = me, 1
+
+    def __exit__(self, *exc_info: object) -> None:
+        with self._guard:
+            self._depth -= 1
+            if self._depth:
+                return
+            if self._waiters:
+                self._owner = _HANDED_OVER
+                self._waiters.popleft().release()
+            else:
+                self._owner = None
+
+
 @dataclass
 class Database:
     """Two session factories over one pool: plain reads, and writes that take the lock."""
@@ -59,8 +99,10 @@ class Database:
         self.is_sqlite = self.engine.dialect.name == "sqlite"
         # SQLite has one writer at a time and makes the others poll with growing sleeps (up
         # to 100 ms each), so under load some writers starved for seconds; queueing this
-        # process's writers on a lock first leaves SQLite's wait to other processes.
-        self._write_lock = threading.RLock() if self.is_sqlite else contextlib.nullcontext()
+        # process's writers on a lock first leaves SQLite's wait to other processes. The
+        # queue is first come, first served: with 32 writers on an RLock, whoever was
+        # running took it again ahead of older waiters, and the p99 of a proposal paid.
+        self._write_lock = FifoLock() if self.is_sqlite else contextlib.nullcontext()
         writer = self.engine.execution_options(**{_IMMEDIATE: True}) if self.is_sqlite else None
         self._reads = sessionmaker(self.engine, expire_on_commit=False)
         self._writes = sessionmaker(writer or self.engine, expire_on_commit=False)

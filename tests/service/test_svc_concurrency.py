@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import threading
+import time
 
 from sqlalchemy import select
 
 from service import campaigns
+from service.db import FifoLock
 from service.errors import Problem
 from service.models import Experiment
 from service.schemas import ObservationItem, ProposalRequest
@@ -62,3 +64,35 @@ def test_concurrent_results_for_one_experiment_complete_it_once(client, db):
     wins = [r for r in results if isinstance(r, dict)]
     conflicts = [r for r in results if isinstance(r, Problem) and r.status == 409]
     assert len(wins) == 1 and len(conflicts) == 3
+
+
+def test_the_sqlite_write_lock_serves_its_waiters_first_come_first_served():
+    """A holder that releases and asks again queues behind the threads already waiting (a
+    plain lock lets the running thread take it straight back)."""
+    lock, order, queued = FifoLock(), [], threading.Event()
+
+    def holder() -> None:
+        with lock:
+            queued.wait(timeout=30)
+        with lock:
+            order.append("holder again")
+
+    def waiter(name: str) -> None:
+        with lock, lock:  # reentrant
+            order.append(name)
+
+    first = threading.Thread(target=holder)
+    first.start()
+    while lock._owner is None:
+        time.sleep(0.001)
+    waiters = []
+    for i in range(3):
+        waiters.append(threading.Thread(target=waiter, args=(f"waiter {i}",)))
+        waiters[-1].start()
+        deadline = time.monotonic() + 30
+        while len(lock._waiters) < i + 1 and time.monotonic() < deadline:
+            time.sleep(0.001)
+    queued.set()
+    for t in [first, *waiters]:
+        t.join(timeout=30)
+    assert order == ["waiter 0", "waiter 1", "waiter 2", "holder again"]
