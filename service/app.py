@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import logging
 
+import anyio.to_thread
 from fastapi import FastAPI, Response
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.routing import APIRoute
@@ -37,6 +38,9 @@ def create_app(settings: Settings | None = None, *, migrate: bool = True) -> Fas
         if migrate:
             upgrade(settings.url)
         runtime = app.state.runtime = _runtime(settings)
+        # With 32 requests on 32 threads, the thread holding SQLite's write lock waited for
+        # the GIL behind the others: at 4, a 32-client load ran 1.1-1.25x faster.
+        anyio.to_thread.current_default_thread_limiter().total_tokens = settings.request_threads
         app.state.metrics = metrics.app_registry(runtime.db)
         metrics.listen_to_jax()
         metrics.time_gc()

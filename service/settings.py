@@ -41,6 +41,13 @@ class Settings(BaseSettings):
         "(off by default: on CPU it did not pay, see benchmarks/service_load.py)",
     )
     warm_up: bool = Field(True, description="compile the hosted agents' planners at start")
+    request_threads: int = Field(
+        4,
+        ge=1,
+        description="threads running the routes' blocking work at once (anyio's default: 40); "
+        "the rest queue: fewer runnable threads spend less on passing the GIL around, "
+        "see benchmarks/service_load.py",
+    )
     log_level: str = "info"
 
     @field_validator("database_url")

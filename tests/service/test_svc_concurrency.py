@@ -5,9 +5,11 @@ from __future__ import annotations
 import threading
 import time
 
+from fastapi.testclient import TestClient
 from sqlalchemy import select
 
 from service import campaigns
+from service.app import create_app
 from service.db import FifoLock
 from service.errors import Problem
 from service.models import Experiment
@@ -96,3 +98,28 @@ def test_the_sqlite_write_lock_serves_its_waiters_first_come_first_served():
     for t in [first, *waiters]:
         t.join(timeout=30)
     assert order == ["waiter 0", "waiter 1", "waiter 2", "holder again"]
+
+
+def test_routes_run_no_more_than_request_threads_at_once(settings, monkeypatch):
+    """Six clients at once on a server of two request threads: two run, the rest queue."""
+    running, peak, guard = [0], [0], threading.Lock()
+    read = campaigns.get_campaign
+
+    def slow_read(*args):
+        with guard:
+            running[0] += 1
+            peak[0] = max(peak[0], running[0])
+        time.sleep(0.1)
+        with guard:
+            running[0] -= 1
+        return read(*args)
+
+    settings = settings.model_copy(update={"request_threads": 2})
+    with TestClient(create_app(settings)) as client:
+        campaign = make_campaign(client)
+        monkeypatch.setattr(campaigns, "get_campaign", slow_read)
+        responses = _together(
+            6, lambda i: client.get(f"/v1/campaigns/{campaign['id']}", headers=ADMIN)
+        )
+    assert [r.status_code for r in responses] == [200] * 6
+    assert peak[0] == 2
