@@ -32,6 +32,8 @@ start with and without the persistent compilation cache, against a real ``basil 
 figures (mean batch, planner time and busy share) are left out, since each process keeps
 its own ``/metrics`` and a scrape reaches one of them. The wait for the warm-up reads one
 process too; the processes warm up side by side, and the warm-up round of requests follows.
+The servers inherit this process's environment: ``BASIL_REQUEST_THREADS=40`` runs them with
+anyio's default thread count instead of the service's (the JSON records which ran).
 ``--particles`` gives every campaign that planning budget instead of the agent's own, so
 that planning, the part merging can share, dominates a proposal's cost.
 Clients and server share this machine's cores. The database is SQLite, or with
@@ -61,6 +63,7 @@ if __name__ == "__main__":
 
 from benchmarks.server_process import ServerProcess, scratch_postgres_database  # noqa: E402
 from service.client import BasilClient  # noqa: E402
+from service.settings import Settings  # noqa: E402
 
 BOX = {"parameters": [{"name": f"x{i}", "type": "continuous", "low": 0.0, "high": 1.0}
                       for i in range(2)]}
@@ -72,9 +75,10 @@ MERGE_SETTINGS = (False, True)
 ROUNDS = 3  # load rounds per setting and client count; each row gives their medians
 
 
-def _percentiles(seconds: list[float]) -> dict[str, float]:
+def _percentiles(seconds: list[float], prefix: str = "") -> dict[str, float]:
     ms = 1000.0 * np.asarray(seconds)
-    return {"p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99))}
+    return {f"{prefix}p50_ms": float(np.percentile(ms, 50)),
+            f"{prefix}p99_ms": float(np.percentile(ms, 99))}
 
 
 def _seeded_campaign(client: BasilClient, agent: str, seed: int,
@@ -142,9 +146,11 @@ def _usage_between(before: dict, after: dict, proposals: int, wall: float) -> di
 
 def _load(server: ServerProcess, campaigns: list[str], repeats: int) -> dict:
     """Every client proposes ``repeats`` times on its own campaign, all starting together;
-    also the mean number of proposals per planner call (the merged batch size)."""
+    also the mean number of proposals per planner call (the merged batch size), and the
+    latency of the cancels (a request queued for a thread may wait in either)."""
     clients = len(campaigns)
     latencies: list[list[float]] = [[] for _ in range(clients)]
+    cancels: list[list[float]] = [[] for _ in range(clients)]
     barrier = threading.Barrier(clients + 1)
 
     def robot(index: int) -> None:
@@ -155,7 +161,9 @@ def _load(server: ServerProcess, campaigns: list[str], repeats: int) -> dict:
                 start = time.perf_counter()
                 experiments = client.propose(campaigns[index], 1)["experiments"]
                 latencies[index].append(time.perf_counter() - start)
+                start = time.perf_counter()
                 client.cancel_experiment(campaigns[index], experiments[0]["id"])
+                cancels[index].append(time.perf_counter() - start)
 
     threads = [threading.Thread(target=robot, args=(i,)) for i in range(clients)]
     for thread in threads:
@@ -169,7 +177,8 @@ def _load(server: ServerProcess, campaigns: list[str], repeats: int) -> dict:
     total = clients * repeats
     return {"clients": clients, "proposals": total, "seconds": wall, "per_s": total / wall,
             **_usage_between(before, _usage(server), total, wall),
-            **_percentiles([s for client_s in latencies for s in client_s])}
+            **_percentiles([s for client_s in latencies for s in client_s]),
+            **_percentiles([s for client_s in cancels for s in client_s], "cancel_")}
 
 
 def arrival_times(campaigns: int, rate: float, seconds: float, seed: int) -> list[np.ndarray]:
@@ -368,6 +377,7 @@ def main() -> None:
     }
     result = {"agent": args.agent, "particles": args.particles, "repeats": args.repeats,
               "api_workers": args.api_workers,
+              "request_threads": Settings().request_threads,
               "database": "postgresql" if args.postgres else "sqlite", "load": rows,
               "arrivals": arrival_rows, "ceiling": ceiling, "ratios": ratios,
               "cold_start": cold, "targets": checks, "machine": platform.platform(),
@@ -380,12 +390,13 @@ def main() -> None:
     processes = f", {args.api_workers} API processes" if args.api_workers > 1 else ""
     table = Table(title=f"proposal load, {args.agent}{budget}, {result['database']}{processes}, "
                   "single proposals, own campaign each")
-    for column in ("merge", "clients", "p50 ms", "p99 ms", "proposals/s", "mean batch",
-                   "server CPU ms", "planner ms", "planner busy"):
+    for column in ("merge", "clients", "p50 ms", "p99 ms", "cancel p99 ms", "proposals/s",
+                   "mean batch", "server CPU ms", "planner ms", "planner busy"):
         table.add_column(column, justify="right")
     for r in rows:
         table.add_row(str(r["merge"]), str(r["clients"]), f"{r['p50_ms']:.1f}",
-                      f"{r['p99_ms']:.1f}", f"{r['per_s']:.1f}", _shown(r["mean_batch"], ".1f"),
+                      f"{r['p99_ms']:.1f}", f"{r['cancel_p99_ms']:.1f}", f"{r['per_s']:.1f}",
+                      _shown(r["mean_batch"], ".1f"),
                       f"{r['server_cpu_ms']:.1f}", _shown(r["planner_ms"], ".1f"),
                       _shown(r["planner_busy"], ".0%"))
     console.print(table)
