@@ -39,7 +39,7 @@ def create_app(settings: Settings | None = None, *, migrate: bool = True) -> Fas
             upgrade(settings.url)
         runtime = app.state.runtime = _runtime(settings)
         # With 32 requests on 32 threads, the thread holding SQLite's write lock waited for
-        # the GIL behind the others: at 4, a 32-client load ran 1.1-1.25x faster.
+        # the GIL behind the others: capped at 4 or 8, a 32-client load ran 1.06-1.25x faster.
         anyio.to_thread.current_default_thread_limiter().total_tokens = settings.request_threads
         app.state.metrics = metrics.app_registry(runtime.db)
         metrics.listen_to_jax()
