@@ -230,9 +230,11 @@ def run_agent(
     seed: int,
     reward: str = "best_found",
     advance: Callable[[int], None] = lambda n: None,
+    inspect: Callable[[int, list, np.ndarray], None] | None = None,
 ) -> AgentRun:
     """One campaign per task, steps outer and tasks inner so each step scores all tasks at once.
-    ``advance(n)`` is told after every step that ``n`` more proposals are done."""
+    ``advance(n)`` is told after every step that ``n`` more proposals are done;
+    ``inspect(t, beliefs, points)`` sees each step's proposals beside the beliefs that made them."""
     root = jax.random.key(seed)
     propose_root, outcome_root = jax.random.fold_in(root, 1), jax.random.fold_in(root, 2)
     beliefs, takes_reward = [], False
@@ -259,6 +261,8 @@ def run_agent(
             if space.is_pool:
                 indices[i] = _pool_index(agent, proposal.candidate_index, measured[i])
                 points[i] = space.pool[indices[i]]
+        if inspect is not None:
+            inspect(t, beliefs, points)
         actions = suite.actions(points, indices)
         values[:, t] = suite.values(actions)
         outcomes[:, t] = suite.outcomes(jax.random.fold_in(outcome_root, t), actions)
