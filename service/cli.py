@@ -46,6 +46,7 @@ def serve(
         host=host or settings.host,
         port=port or settings.port,
         workers=workers,
+        timeout_worker_healthcheck=settings.worker_healthcheck_s,
         log_level=settings.log_level,
     )
 

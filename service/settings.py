@@ -41,6 +41,14 @@ class Settings(BaseSettings):
         "(off by default: on CPU it did not pay, see benchmarks/service_load.py)",
     )
     warm_up: bool = Field(True, description="compile the hosted agents' planners at start")
+    worker_healthcheck_s: int = Field(
+        60,
+        ge=1,
+        description="with several HTTP workers (``basil serve --workers N``): how long a worker "
+        "may leave uvicorn's health check unanswered before it is killed and replaced; "
+        "uvicorn's 5 s killed workers still compiling their planners on a busy machine, and "
+        "each replacement compiled again",
+    )
     request_threads: int = Field(
         4,
         ge=1,
