@@ -402,6 +402,7 @@ class _Trained(Agent):
         )
 
     def summarize(self, space: DesignSpace, belief: Belief, query: np.ndarray) -> BeliefSummary:
+        belief = self._synced(space, belief)  # before any data: in the campaign's reward mode
         # Host arrays, one transfer with the call: ``jnp.asarray`` per leaf cost 0.7 ms.
         hyper = self._hyper(belief, np.asarray)
         query = np.asarray(query, np.float32).reshape(-1, space.frame_dim)

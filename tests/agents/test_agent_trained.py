@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from agents import outcome_scale
-from agents.base import PlanningBudget, dumps_belief, loads_belief
+from agents.base import PlanningBudget, configure_belief, dumps_belief, loads_belief
 from agents.space import DesignSpace
 from agents.trained.varibased import VariBAsEDAgent, VariBAsEDBanditAgent, available
 from agents.training.acting import hosted_hyper
@@ -37,6 +37,19 @@ def continuous_agent():
 def bandit_agent():
     _require("varibased-bandit")
     return VariBAsEDBanditAgent()
+
+
+def test_a_summary_before_any_data_is_in_the_campaigns_reward_mode(continuous_agent):
+    """The service and the harness set the reward mode after ``init_belief``; a summary
+    (the dashboard's first view) must read the belief of that mode, as propose does."""
+    agent = continuous_agent
+    space = DesignSpace.build([{"name": "x", "type": "continuous", "low": 0.0, "high": 1.0}])
+    query = np.linspace(0, 1, 5)[:, None]
+    configured, _ = configure_belief(agent.init_belief(space, 0), 20, "cumulative")
+    direct = agent.init_belief(space, 0, "cumulative")
+    np.testing.assert_allclose(
+        agent.summarize(space, configured, query).mean, agent.summarize(space, direct, query).mean
+    )
 
 
 def test_fourier_campaign_of_five_steps(continuous_agent):
