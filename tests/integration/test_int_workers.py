@@ -69,4 +69,4 @@ def test_two_workers_serve_and_a_paused_one_is_not_replaced(tmp_path):
         with ThreadPoolExecutor(8) as pool:
             ids = list(pool.map(propose, range(16)))
         assert len(set(ids)) == 16  # every proposal its own experiment (the kernel spreads the
-    # connections over both processes; which one served each is not checked)
+        # connections over both processes; which one served each is not checked)
