@@ -5,7 +5,12 @@
   argmax of the predictive mean over a grid: 256 points in 1-D, 1,024 uniform ones above);
 - ``simple``: the regret of the best experiment so far;
 - ``exploit_share``: the fraction of campaigns whose proposal lies within ``NEAR`` (sup norm,
-  unit-cube frame) of that argmax, i.e. that exploit what the belief already holds.
+  unit-cube frame) of that argmax, i.e. that exploit what the belief already holds;
+- ``belief_nll``: the mean negative log predictive density of the true noise-free values on
+  the grid under the belief's predictive (a Gaussian per point), and ``coverage``: the share
+  of grid points whose true value lies inside the predictive's central 95% interval. A
+  calibrated belief covers about 0.95; one that covers far less is overconfident, and an
+  overconfident belief sees little to gain from exploring.
 
 An agent whose proposals sit on its belief's argmax while that argmax's regret stays high
 has settled on a local optimum: more planning cannot help it, a better-calibrated belief
@@ -37,6 +42,7 @@ CELLS = [("fourier", 1), ("gp", 1), ("fourier", 2), ("gp", 2)]
 AGENTS = ["varibased", "gp-ucb"]  # in cumulative mode: the reward the 0.8x target is set in
 STEPS = 20
 NEAR = 0.05
+Z95 = 1.959964  # half-width of the central 95% interval of a standard normal
 
 
 def query_grid(dims: int) -> np.ndarray:
@@ -57,18 +63,38 @@ def trace_agent(
     agent_id: str, suite: Suite, grid: np.ndarray, steps: int, seed: int
 ) -> dict[str, np.ndarray]:
     """One campaign per task; per step [N, T]: values of the proposals and of the belief's
-    argmax, and whether the proposal exploits that argmax."""
+    argmax, and whether the proposal exploits that argmax; per step [N, T, G]: the belief's
+    predictive mean and std on the grid."""
     agent = resolve_agent(agent_id)
-    argmax_index = np.zeros((suite.size, steps), int)
+    mean = np.zeros((suite.size, steps, len(grid)))
+    std = np.zeros((suite.size, steps, len(grid)))
     near = np.zeros((suite.size, steps), bool)
 
     def inspect(t: int, beliefs: list, points: np.ndarray) -> None:
         for i, (space, belief) in enumerate(zip(suite.spaces, beliefs, strict=True)):
-            argmax_index[i, t] = int(np.argmax(agent.summarize(space, belief, grid).mean))
-        near[:, t] = np.abs(points - grid[argmax_index[:, t]]).max(axis=1) <= NEAR
+            summary = agent.summarize(space, belief, grid)
+            mean[i, t], std[i, t] = summary.mean, summary.std
+        argmax = grid[np.argmax(mean[:, t], axis=1)]
+        near[:, t] = np.abs(points - argmax).max(axis=1) <= NEAR
 
     run = run_agent(agent, suite, steps, seed, reward="cumulative", inspect=inspect)
-    return {"values": run.values, "argmax_index": argmax_index, "near": near}
+    return {
+        "values": run.values,
+        "argmax_index": np.argmax(mean, axis=2),
+        "near": near,
+        "mean": mean,
+        "std": std,
+    }
+
+
+def calibration(trace: dict[str, np.ndarray], on_grid: np.ndarray) -> dict[str, np.ndarray]:
+    """Per campaign and step [N, T]: the grid-mean NLL of the true values under the belief's
+    Gaussian predictive, and the share of grid points inside its central 95% interval."""
+    truth = on_grid[:, None, :]
+    std = np.maximum(trace["std"], 1e-6)  # an exactly interpolating GP has std 0 at its data
+    z = (truth - trace["mean"]) / std
+    nll = 0.5 * z**2 + np.log(std) + 0.5 * np.log(2 * np.pi)
+    return {"belief_nll": nll.mean(axis=2), "coverage": (np.abs(z) <= Z95).mean(axis=2)}
 
 
 def cell_rows(
@@ -98,8 +124,8 @@ def cell_rows(
             "steps": steps,
             "reward": "cumulative",
         }
-        for name, regret in regrets.items():
-            row[name] = [stats.mean_summary(regret[:, t]) for t in range(steps)]
+        for name, per_step in (regrets | calibration(trace, on_grid)).items():
+            row[name] = [stats.mean_summary(per_step[:, t]) for t in range(steps)]
         row["exploit_share"] = trace["near"].mean(axis=0).tolist()
         rows.append(row)
     return rows
@@ -107,10 +133,10 @@ def cell_rows(
 
 def plot(rows: list[dict[str, Any]], path: Path) -> Path:
     cells = list(dict.fromkeys((r["prior"], r["dims"]) for r in rows))
-    figure, axes = plt.subplots(2, len(cells), figsize=(4.2 * len(cells), 6.4), squeeze=False)
+    figure, axes = plt.subplots(3, len(cells), figsize=(4.2 * len(cells), 9.6), squeeze=False)
     styles = {"proposal": "-", "belief_argmax": "--", "simple": ":"}
     for column, (prior, dims) in enumerate(cells):
-        top, bottom = axes[0, column], axes[1, column]
+        top, middle, bottom = axes[:, column]
         for row in (r for r in rows if (r["prior"], r["dims"]) == (prior, dims)):
             steps = np.arange(1, row["steps"] + 1)
             colour = None
@@ -120,25 +146,31 @@ def plot(rows: list[dict[str, Any]], path: Path) -> Path:
                     steps, mean, style, color=colour, label=f"{row['agent']} {measure}"
                 )
                 colour = line.get_color()
-            bottom.plot(steps, row["exploit_share"], color=colour, label=row["agent"])
+            middle.plot(steps, row["exploit_share"], color=colour, label=row["agent"])
+            coverage = [c["mean"] for c in row["coverage"]]
+            bottom.plot(steps, coverage, color=colour, label=row["agent"])
         top.set_title(f"{prior} D={dims}")
         top.set_ylabel("mean regret")
-        bottom.set_ylabel(f"share within {NEAR} of the belief argmax")
-        bottom.set_ylim(0, 1)
+        middle.set_ylabel(f"share within {NEAR} of the belief argmax")
+        bottom.set_ylabel("share of the truth inside the 95% interval")
+        bottom.axhline(0.95, color="grey", linewidth=0.8, linestyle="--")
+        for axis in (middle, bottom):
+            axis.set_ylim(0, 1)
         bottom.set_xlabel("experiment")
-    axes[0, 0].legend(fontsize=7)
-    axes[1, 0].legend(fontsize=7)
+    for axis in axes[:, 0]:
+        axis.legend(fontsize=7)
     return save_figure(figure, path)
 
 
 def table(rows: list[dict[str, Any]]) -> Table:
-    out = Table(title="exploration (cumulative mode): mean regret at t = 5 / 10 / T")
-    for column in ("cell", "agent", "proposal", "belief argmax", "best so far", "exploit share"):
+    out = Table(title="exploration (cumulative mode): means at t = 5 / 10 / T")
+    columns = ("proposal", "belief argmax", "best so far", "exploit share", "NLL", "95% coverage")
+    for column in ("cell", "agent", *columns):
         out.add_column(column)
     for r in rows:
         shown = [t for t in (5, 10) if t < r["steps"]] + [r["steps"]]
-        at = lambda measure, r=r, shown=shown: " / ".join(
-            f"{r[measure][t - 1]['mean']:.3f}" for t in shown
+        at = lambda measure, r=r, shown=shown, digits=3: " / ".join(
+            f"{r[measure][t - 1]['mean']:.{digits}f}" for t in shown
         )
         out.add_row(
             f"{r['prior']} D={r['dims']}",
@@ -147,6 +179,8 @@ def table(rows: list[dict[str, Any]]) -> Table:
             at("belief_argmax"),
             at("simple"),
             f"{np.mean(r['exploit_share'][shown[0] - 1 :]):.2f} (t >= {shown[0]})",
+            at("belief_nll", digits=2),
+            at("coverage", digits=2),
         )
     return out
 

@@ -17,8 +17,24 @@ def test_rows_hold_consistent_per_step_measures(tmp_path):
     assert (np.diff(simple) <= 1e-12).all() and (simple <= proposal + 1e-12).all()
     assert simple[0] == proposal[0]  # one experiment: the best so far is the proposal
     assert all(0.0 <= share <= 1.0 for share in row["exploit_share"])
+    coverage = np.array([c["mean"] for c in row["coverage"]])
+    assert coverage.shape == (4,) and ((coverage >= 0) & (coverage <= 1)).all()
+    assert np.isfinite([c["mean"] for c in row["belief_nll"]]).all()
     assert exploration.plot([row], tmp_path / "e.png").read_bytes()[:4] == b"\x89PNG"
     assert exploration.table([row]).row_count == 1
+
+
+def test_calibration_scores_a_matching_predictive_above_an_overconfident_one():
+    rng = np.random.default_rng(0)
+    truth = rng.normal(size=(2, 50))  # [N, G]
+    shape = (2, 3, 50)  # [N, T, G]
+    calibrated = {"mean": np.zeros(shape), "std": np.ones(shape)}
+    overconfident = {"mean": np.zeros(shape), "std": np.full(shape, 0.1)}
+    good = exploration.calibration(calibrated, truth)
+    bad = exploration.calibration(overconfident, truth)
+    assert good["coverage"].shape == good["belief_nll"].shape == (2, 3)
+    assert good["coverage"].mean() > 0.85 and bad["coverage"].mean() < 0.3
+    assert (good["belief_nll"] < bad["belief_nll"]).all()
 
 
 def test_grid_covers_the_unit_cube():
