@@ -17,21 +17,18 @@ intervals per step; JSON and one PNG (RMSE on top, coverage below, one column pe
 
 from __future__ import annotations
 
-import json
-import time
 from pathlib import Path
 from typing import Annotated, Any
 
 import jax
 import numpy as np
 import typer
-from rich.console import Console
 from rich.table import Table
 
 from agents.base import configure_belief
 from benchmarks import stats
 from benchmarks.agents import SEED
-from benchmarks.exploration import CELLS, calibration, grid_values, query_grid
+from benchmarks.exploration import calibration, grid_values, query_grid, run_cells
 from benchmarks.harness import DEFAULT_TASKS, Suite, build_suite, campaign_seed, resolve_agent
 from benchmarks.plots import plt, save_figure
 
@@ -146,22 +143,7 @@ def main(
     json_path: Annotated[Path, typer.Option("--json")] = Path("benchmarks/results/belief_fit.json"),
     plot_path: Annotated[Path, typer.Option("--plot")] = Path("benchmarks/results/belief_fit.png"),
 ) -> None:
-    console = Console()
-    start = time.perf_counter()
-    rows = []
-    for prior, dims in CELLS:
-        rows += cell_rows(prior, dims, tasks, seed)
-        console.log(f"{prior} D={dims} done")
-    console.print(table(rows))
-    report = {
-        "results": rows,
-        "confidence": stats.CONFIDENCE,
-        "command": f"python -m benchmarks.belief_fit --tasks {tasks} --seed {seed}",
-        "wall_s": round(time.perf_counter() - start, 1),
-    }
-    json_path.parent.mkdir(parents=True, exist_ok=True)
-    json_path.write_text(json.dumps(report, indent=1) + "\n")
-    console.print(f"wrote {json_path} and {plot(rows, plot_path)}")
+    run_cells("belief_fit", cell_rows, table, plot, tasks, seed, json_path, plot_path)
 
 
 if __name__ == "__main__":

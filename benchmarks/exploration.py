@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -185,14 +186,19 @@ def table(rows: list[dict[str, Any]]) -> Table:
     return out
 
 
-def main(
-    tasks: Annotated[int, typer.Option(help="campaigns per cell")] = DEFAULT_TASKS,
-    seed: Annotated[int, typer.Option(help="task seed (the evaluation's held-out one)")] = SEED,
-    json_path: Annotated[Path, typer.Option("--json")] = Path(
-        "benchmarks/results/exploration.json"
-    ),
-    plot_path: Annotated[Path, typer.Option("--plot")] = Path("benchmarks/results/exploration.png"),
+def run_cells(
+    module: str,
+    cell_rows: Callable[[str, int, int, int], list[dict[str, Any]]],
+    table: Callable[[list[dict[str, Any]]], Table],
+    plot: Callable[[list[dict[str, Any]], Path], Path],
+    tasks: int,
+    seed: int,
+    json_path: Path,
+    plot_path: Path,
+    **extra: Any,
 ) -> None:
+    """Every cell of ``CELLS``: the table, then the JSON report and the plot (the ``main`` of
+    this diagnostic and of ``benchmarks.belief_fit``)."""
     console = Console()
     start = time.perf_counter()
     rows = []
@@ -202,14 +208,25 @@ def main(
     console.print(table(rows))
     report = {
         "results": rows,
-        "near": NEAR,
+        **extra,
         "confidence": stats.CONFIDENCE,
-        "command": f"python -m benchmarks.exploration --tasks {tasks} --seed {seed}",
+        "command": f"python -m benchmarks.{module} --tasks {tasks} --seed {seed}",
         "wall_s": round(time.perf_counter() - start, 1),
     }
     json_path.parent.mkdir(parents=True, exist_ok=True)
     json_path.write_text(json.dumps(report, indent=1) + "\n")
     console.print(f"wrote {json_path} and {plot(rows, plot_path)}")
+
+
+def main(
+    tasks: Annotated[int, typer.Option(help="campaigns per cell")] = DEFAULT_TASKS,
+    seed: Annotated[int, typer.Option(help="task seed (the evaluation's held-out one)")] = SEED,
+    json_path: Annotated[Path, typer.Option("--json")] = Path(
+        "benchmarks/results/exploration.json"
+    ),
+    plot_path: Annotated[Path, typer.Option("--plot")] = Path("benchmarks/results/exploration.png"),
+) -> None:
+    run_cells("exploration", cell_rows, table, plot, tasks, seed, json_path, plot_path, near=NEAR)
 
 
 if __name__ == "__main__":
