@@ -28,7 +28,14 @@ from rich.table import Table
 from agents.base import configure_belief
 from benchmarks import stats
 from benchmarks.agents import SEED
-from benchmarks.exploration import calibration, grid_values, query_grid, run_cells
+from benchmarks.exploration import (
+    calibration,
+    coverage_axis,
+    grid_values,
+    means_at,
+    query_grid,
+    run_cells,
+)
 from benchmarks.harness import DEFAULT_TASKS, Suite, build_suite, campaign_seed, resolve_agent
 from benchmarks.plots import plt, save_figure
 
@@ -113,9 +120,7 @@ def plot(rows: list[dict[str, Any]], path: Path) -> Path:
                 axis.fill_between(steps, lo, hi, color=line.get_color(), alpha=0.2)
         top.set_title(f"{prior} D={dims}, uniform designs")
         top.set_ylabel("RMSE of the predictive mean on the grid")
-        bottom.set_ylabel("share of the truth inside the 95% interval")
-        bottom.axhline(0.95, color="grey", linewidth=0.8, linestyle="--")
-        bottom.set_ylim(0, 1)
+        coverage_axis(bottom)
         bottom.set_xlabel("observations")
     for axis in axes[:, 0]:
         axis.legend(fontsize=7)
@@ -127,12 +132,10 @@ def table(rows: list[dict[str, Any]]) -> Table:
     for column in ("cell", "agent", "RMSE", "95% coverage", "NLL"):
         out.add_column(column)
     for r in rows:
-        shown = [t for t in (5, 10) if t < r["steps"]] + [r["steps"]]
-        at = lambda measure, r=r, shown=shown: " / ".join(
-            f"{r[measure][t - 1]['mean']:.3f}" for t in shown
-        )
         out.add_row(
-            f"{r['prior']} D={r['dims']}", r["agent"], at("rmse"), at("coverage"), at("belief_nll")
+            f"{r['prior']} D={r['dims']}",
+            r["agent"],
+            *(means_at(r, measure) for measure in ("rmse", "coverage", "belief_nll")),
         )
     return out
 

@@ -132,6 +132,23 @@ def cell_rows(
     return rows
 
 
+def shown_steps(row: dict[str, Any]) -> list[int]:
+    """The steps a table shows: 5, 10 and the last."""
+    return [t for t in (5, 10) if t < row["steps"]] + [row["steps"]]
+
+
+def means_at(row: dict[str, Any], measure: str, digits: int = 3) -> str:
+    """``"m5 / m10 / mT"``: a per-step measure's means at the shown steps."""
+    return " / ".join(f"{row[measure][t - 1]['mean']:.{digits}f}" for t in shown_steps(row))
+
+
+def coverage_axis(axis) -> None:
+    """Label an axis of 95% coverage and mark the share a calibrated belief reaches."""
+    axis.set_ylabel("share of the truth inside the 95% interval")
+    axis.axhline(0.95, color="grey", linewidth=0.8, linestyle="--")
+    axis.set_ylim(0, 1)
+
+
 def plot(rows: list[dict[str, Any]], path: Path) -> Path:
     cells = list(dict.fromkeys((r["prior"], r["dims"]) for r in rows))
     figure, axes = plt.subplots(3, len(cells), figsize=(4.2 * len(cells), 9.6), squeeze=False)
@@ -153,10 +170,8 @@ def plot(rows: list[dict[str, Any]], path: Path) -> Path:
         top.set_title(f"{prior} D={dims}")
         top.set_ylabel("mean regret")
         middle.set_ylabel(f"share within {NEAR} of the belief argmax")
-        bottom.set_ylabel("share of the truth inside the 95% interval")
-        bottom.axhline(0.95, color="grey", linewidth=0.8, linestyle="--")
-        for axis in (middle, bottom):
-            axis.set_ylim(0, 1)
+        middle.set_ylim(0, 1)
+        coverage_axis(bottom)
         bottom.set_xlabel("experiment")
     for axis in axes[:, 0]:
         axis.legend(fontsize=7)
@@ -169,19 +184,16 @@ def table(rows: list[dict[str, Any]]) -> Table:
     for column in ("cell", "agent", *columns):
         out.add_column(column)
     for r in rows:
-        shown = [t for t in (5, 10) if t < r["steps"]] + [r["steps"]]
-        at = lambda measure, r=r, shown=shown, digits=3: " / ".join(
-            f"{r[measure][t - 1]['mean']:.{digits}f}" for t in shown
-        )
+        first = shown_steps(r)[0]
         out.add_row(
             f"{r['prior']} D={r['dims']}",
             r["agent"],
-            at("proposal"),
-            at("belief_argmax"),
-            at("simple"),
-            f"{np.mean(r['exploit_share'][shown[0] - 1 :]):.2f} (t >= {shown[0]})",
-            at("belief_nll", digits=2),
-            at("coverage", digits=2),
+            means_at(r, "proposal"),
+            means_at(r, "belief_argmax"),
+            means_at(r, "simple"),
+            f"{np.mean(r['exploit_share'][first - 1 :]):.2f} (t >= {first})",
+            means_at(r, "belief_nll", digits=2),
+            means_at(r, "coverage", digits=2),
         )
     return out
 
