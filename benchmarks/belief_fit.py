@@ -61,7 +61,12 @@ def random_designs(suite: Suite, steps: int, seed: int) -> tuple[np.ndarray, np.
 
 
 def trace_beliefs(
-    agent_id: str, suite: Suite, designs: np.ndarray, outcomes: np.ndarray, grid: np.ndarray
+    agent_id: str,
+    suite: Suite,
+    designs: np.ndarray,
+    outcomes: np.ndarray,
+    grid: np.ndarray,
+    seed: int,
 ) -> dict[str, np.ndarray]:
     """The agent's predictive on the grid after each observation: mean and std [N, T, G]."""
     agent = resolve_agent(agent_id)
@@ -70,7 +75,7 @@ def trace_beliefs(
     for i, space in enumerate(suite.spaces):
         # The reward mode only matters to agents that plan; every agent sees it the same way.
         belief, _ = configure_belief(
-            agent.init_belief(space, campaign_seed(SEED, i)), steps, "cumulative"
+            agent.init_belief(space, campaign_seed(seed, i)), steps, "cumulative"
         )
         for t in range(steps):
             belief = agent.update(space, belief, designs[i, t], float(outcomes[i, t]))
@@ -88,7 +93,7 @@ def cell_rows(
     designs, outcomes = random_designs(suite, steps, seed)
     rows = []
     for agent_id in agents:
-        trace = trace_beliefs(agent_id, suite, designs, outcomes, grid)
+        trace = trace_beliefs(agent_id, suite, designs, outcomes, grid, seed)
         per_step = calibration(trace, truth)
         per_step["rmse"] = np.sqrt(((trace["mean"] - truth[:, None, :]) ** 2).mean(axis=2))
         row: dict[str, Any] = {
