@@ -11,13 +11,15 @@ Unbatched shapes below (``vmap`` adds batch axes):
 - ``encode(carry, actions [T, A], outcomes [T], states [T, S], resets [T])`` is the same over
   a window, resets included, in one scan;
 - ``policy(latent [L], state [S])`` -> box ``Gaussian`` (pre-tanh) or categorical logits [A];
-- ``value(latent, state)`` -> [], ``outcome(latent, state, action)`` -> ``Gaussian`` of the
-  outcome y (scalar mean/log_std), ``next_state(latent, state, action)`` -> ``Gaussian`` [S];
+- ``value(latent, state)`` -> [], ``outcome(latent, state, action, memory)`` -> ``Gaussian``
+  of the outcome y (scalar mean/log_std; ``memory`` is the carry's, ``None`` without one),
+  ``next_state(latent, state, action)`` -> ``Gaussian`` [S];
 - ``candidate_scores(latent, state, candidates [N, A])`` -> [N] (finite pools).
 
 Actions are unit-cube points [A] for a box (A = D_max, padded) and one-hot vectors [A] for
-categorical choices (A = k_max). The carry has no batch axis; ``initial_carry(config)`` gives
-the carry of a fresh task.
+categorical choices (A = k_max). The carry (``NetCarry``: the sequence model's, and with
+``memory`` slots the remembered observations of ``agents.networks.memory``) has no batch
+axis; ``initial_carry(config)`` gives the carry of a fresh task.
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ import dataclasses
 import functools
 import json
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal, NamedTuple
 
 import flax.linen as nn
 import flax.serialization
@@ -34,6 +36,7 @@ import jax
 import jax.numpy as jnp
 
 from agents.networks.heads import LOG_STD_MAX, LOG_STD_MIN, MLP, Gaussian, GaussianHead, ScalarHead
+from agents.networks.memory import Memory, MemoryAttention, empty_memory, remember, remember_all
 from agents.networks.sequence import SEQUENCE_MODELS, Carry
 
 ActionKind = Literal["box", "categorical"]
@@ -56,6 +59,9 @@ class NetworkConfig:
     # history is a sum of separate action and outcome terms and cannot count the outcomes
     # of each action (a bandit's per-arm successes).
     mix_widths: tuple[int, ...] = ()
+    # Observations the outcome decoder attends over (0: none, the source's layout, where it
+    # reads the latent alone); at least the horizon, so a whole task is remembered.
+    memory: int = 0
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)
@@ -75,8 +81,22 @@ def _sequence_model(config: NetworkConfig) -> nn.Module:
     return SEQUENCE_MODELS["lstm"](config.features)
 
 
-def initial_carry(config: NetworkConfig) -> Carry:
-    return _sequence_model(config).initial_carry()
+class NetCarry(NamedTuple):
+    sequence: Carry
+    memory: Memory | None  # None without ``NetworkConfig.memory``
+
+
+def initial_carry(config: NetworkConfig) -> NetCarry:
+    memory = empty_memory(config.memory, config.action_dim) if config.memory else None
+    return NetCarry(_sequence_model(config).initial_carry(), memory)
+
+
+def memories(carry: NetCarry, actions, outcomes, resets) -> Any:
+    """The memory after each input of a window (leading axis [T]), as ``encode`` builds it;
+    ``None`` without one."""
+    if carry.memory is None:
+        return None
+    return remember_all(carry.memory, actions, outcomes, resets)[1]
 
 
 class BeliefAgentNet(nn.Module):
@@ -98,6 +118,8 @@ class BeliefAgentNet(nn.Module):
         self.outcome_head = GaussianHead(1, c.head_widths)
         self.state_head = GaussianHead(c.state_dim, c.head_widths)
         self.candidate_head = ScalarHead(c.head_widths)
+        if c.memory:
+            self.memory_attention = MemoryAttention(c.embed_widths)
 
     def _inputs(self, action, outcome, state):
         joined = jnp.concatenate(
@@ -114,13 +136,19 @@ class BeliefAgentNet(nn.Module):
         mean, log_std = jnp.split(self.belief_head(hidden), 2, axis=-1)
         return Gaussian(mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX))
 
-    def encode_step(self, carry, action, outcome, state, reset):
-        carry, hidden = self.sequence_model.step(carry, self._inputs(action, outcome, state), reset)
-        return carry, self._belief(hidden)
+    def encode_step(self, carry: NetCarry, action, outcome, state, reset):
+        inputs = self._inputs(action, outcome, state)
+        sequence, hidden = self.sequence_model.step(carry.sequence, inputs, reset)
+        memory = None if carry.memory is None else remember(carry.memory, action, outcome, reset)
+        return NetCarry(sequence, memory), self._belief(hidden)
 
-    def encode(self, carry, actions, outcomes, states, resets):
-        carry, hidden = self.sequence_model(carry, self._inputs(actions, outcomes, states), resets)
-        return carry, self._belief(hidden)
+    def encode(self, carry: NetCarry, actions, outcomes, states, resets):
+        inputs = self._inputs(actions, outcomes, states)
+        sequence, hidden = self.sequence_model(carry.sequence, inputs, resets)
+        memory = carry.memory
+        if memory is not None:
+            memory = remember_all(memory, actions, outcomes, resets)[0]
+        return NetCarry(sequence, memory), self._belief(hidden)
 
     def _context(self, latent, state):
         return jnp.concatenate([latent, self.embed_state(state)], axis=-1)
@@ -131,9 +159,13 @@ class BeliefAgentNet(nn.Module):
     def value(self, latent, state):
         return self.value_head(self._context(latent, state))
 
-    def outcome(self, latent, state, action) -> Gaussian:
-        x = jnp.concatenate([self._context(latent, state), self.embed_action(action)], axis=-1)
-        dist = self.outcome_head(x)
+    def outcome(self, latent, state, action, memory: Memory | None = None) -> Gaussian:
+        parts = [self._context(latent, state), self.embed_action(action)]
+        if self.config.memory:
+            if memory is None:
+                raise ValueError("this network's outcome decoder needs the carry's memory")
+            parts.append(self.memory_attention(action, memory))
+        dist = self.outcome_head(jnp.concatenate(parts, axis=-1))
         return Gaussian(dist.mean[..., 0], dist.log_std[..., 0])
 
     def next_state(self, latent, state, action) -> Gaussian:
@@ -151,7 +183,7 @@ class BeliefAgentNet(nn.Module):
         latent = belief.mean
         self.policy(latent, states)
         self.value(latent, states)
-        self.outcome(latent, states, actions)
+        self.outcome(latent[0], states[0], actions[0], carry.memory)
         self.next_state(latent, states, actions)
         self.candidate_scores(latent[0], states[0], actions)
         return carry, belief

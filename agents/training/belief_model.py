@@ -144,7 +144,9 @@ class BeliefPlanning:
 
     # --- predictive --------------------------------------------------------------------
     def outcome(self, params, latent, state: HyperState, action_vec) -> Gaussian:
-        return self.net.apply(params, latent, self.features(state), action_vec, method="outcome")
+        return self.net.apply(
+            params, latent, self.features(state), action_vec, state.carry.memory, method="outcome"
+        )
 
     def expected_reward(self, dist: Gaussian, features: Features) -> jax.Array:
         if self.family.outcome_kind == "bernoulli":

@@ -56,7 +56,13 @@ from agents.networks.heads import (
     gaussian_sample,
     masked_logits,
 )
-from agents.networks.model import BeliefAgentNet, NetworkConfig, init_params, initial_carry
+from agents.networks.model import (
+    BeliefAgentNet,
+    NetworkConfig,
+    init_params,
+    initial_carry,
+    memories,
+)
 from agents.networks.sequence import Carry
 from agents.planning.smc import SMCConfig
 from agents.training import buffer as replay
@@ -533,24 +539,23 @@ class VariBAsED:
         cfg = self.config
 
         def encoded(window):
-            return self.net.apply(
-                params,
-                jax.tree.map(lambda c: c[0], window.carry),
-                window.input_action,
-                window.input_outcome,
-                window.features,
-                window.reset,
-                method="encode",
-            )[1]
+            """The beliefs over the window and the decoder's memory at each step."""
+            start = jax.tree.map(lambda c: c[0], window.carry)
+            inputs = (window.input_action, window.input_outcome)
+            _, beliefs = self.net.apply(
+                params, start, *inputs, window.features, window.reset, method="encode"
+            )
+            return beliefs, memories(start, *inputs, window.reset)
 
-        stored_beliefs = encoded(window) if self.frame_reference is None else None
+        stored = encoded(window) if self.frame_reference is None else None
 
         def seen_at(p):
-            """The window and its beliefs as the agent sees them when it acts at ``p``."""
-            if stored_beliefs is not None:
-                return window, stored_beliefs
+            """The window, its beliefs and memories as the agent sees them when it acts at
+            ``p``."""
+            if stored is not None:
+                return window, *stored
             seen = self.reframed(window, p)
-            return seen, encoded(seen)
+            return seen, *encoded(seen)
 
         positions = cfg.burn_in + jnp.arange(cfg.unroll_window)
         task_index = jnp.cumsum(window.reset)  # transitions with equal index share a task
@@ -558,8 +563,8 @@ class VariBAsED:
         no_prior = standard_normal(self.net_config.latent_dim)
 
         def at_position(p, position_key):
-            window, beliefs = seen_at(p)
-            belief = jax.tree.map(lambda x: x[p], beliefs)
+            window, beliefs, memory = seen_at(p)
+            belief, memory = jax.tree.map(lambda x: x[p], (beliefs, memory))
             latents = gaussian_sample(
                 position_key,
                 Gaussian(*(jnp.broadcast_to(x, (cfg.elbo_samples,) + x.shape) for x in belief)),
@@ -579,7 +584,7 @@ class VariBAsED:
 
             def decoded_log_likelihood(latent):
                 def one(s, a, y):
-                    y_dist = self.net.apply(params, latent, s, a, method="outcome")
+                    y_dist = self.net.apply(params, latent, s, a, memory, method="outcome")
                     return self._outcome_log_prob(y_dist, y)
 
                 path = (window.features[decode], window.action[decode], window.outcome[decode])

@@ -16,6 +16,7 @@ from agents.networks.model import (
     NetworkConfig,
     init_params,
     initial_carry,
+    memories,
     params_from_bytes,
     params_to_bytes,
 )
@@ -148,3 +149,75 @@ def test_input_mixing_is_optional_and_old_configs_load_without_it():
     mixed = init_params(mixed_config, jax.random.key(0))["params"]
     assert "mix_inputs" not in plain and "mix_inputs" in mixed
     assert NetworkConfig.from_json(mixed_config.to_json()) == mixed_config
+
+
+def _memory_net(slots=4):
+    config = NetworkConfig("box", 2, state_dim=3, num_layers=1, features=8, memory=slots)
+    return config, BeliefAgentNet(config), init_params(config, jax.random.key(0))
+
+
+def test_memory_keeps_the_inputs_since_the_last_reset_in_a_step_and_a_window():
+    """The window (``encode``, ``memories``) and the step (``encode_step``) remember alike:
+    after a reset, exactly the inputs that follow it, the last ``slots`` of them once the
+    ring is full (slot order does not matter to the decoder)."""
+    config, net, params = _memory_net(slots=4)
+    actions = jax.random.uniform(jax.random.key(1), (T, 2))
+    outcomes = jax.random.normal(jax.random.key(2), (T,))
+    state = jnp.zeros((T, 3))
+    for resets in RESET_PATTERNS:
+        start = initial_carry(config)
+        carry, _ = net.apply(params, start, actions, outcomes, state, resets, method="encode")
+
+        def one(carry, inputs):
+            carry, _ = net.apply(params, carry, *inputs, method="encode_step")
+            return carry, carry.memory
+
+        stepped, per_step = jax.lax.scan(one, start, (actions, outcomes, state, resets))
+        window = memories(start, actions, outcomes, resets)
+        for a, b, c in zip(*map(jax.tree.leaves, (per_step, window, stepped.memory)), strict=True):
+            np.testing.assert_array_equal(a, b)
+            np.testing.assert_array_equal(a[-1], c)
+        last_reset = int(np.flatnonzero(resets)[-1])
+        kept = np.arange(last_reset + 1, T)[-4:]
+        memory = carry.memory
+        assert int(memory.count) == T - 1 - last_reset
+        valid = np.asarray(memory.valid())
+        got = sorted(np.asarray(memory.outcomes)[valid].tolist())
+        np.testing.assert_allclose(got, sorted(np.asarray(outcomes)[kept].tolist()))
+
+
+def test_the_outcome_decoder_attends_to_the_memory():
+    """With ``memory`` the decoder reads the remembered outcomes (changing one moves the
+    prediction, reordering the slots does not) and cannot run without them; an empty
+    memory reads as nothing. Cards written before the field load with no memory."""
+    config, net, params = _memory_net(slots=4)
+    carry = initial_carry(config)
+    actions = jnp.array([[0.1, 0.2], [0.5, 0.5], [0.9, 0.3], [0.4, 0.8]])
+    outcomes = jnp.array([1.0, -0.5, 0.3, 2.0])
+    resets = jnp.zeros(4, bool)
+    full = memories(carry, actions, outcomes, resets)
+    full = jax.tree.map(lambda x: x[-1], full)
+    latent, state, query = jnp.zeros(config.latent_dim), jnp.zeros(3), jnp.array([0.45, 0.5])
+
+    def predicted(memory):
+        return float(net.apply(params, latent, state, query, memory, method="outcome").mean)
+
+    changed = full._replace(outcomes=full.outcomes.at[1].set(3.0))
+    reordered = full._replace(actions=full.actions[::-1], outcomes=full.outcomes[::-1])
+    assert abs(predicted(changed) - predicted(full)) > 1e-4
+    assert predicted(reordered) == pytest.approx(predicted(full), abs=1e-5)
+    empty = carry.memory
+    ignored = empty._replace(outcomes=empty.outcomes + 5.0)  # written, but no slot is valid
+    assert predicted(ignored) == pytest.approx(predicted(empty), abs=1e-6)
+    with pytest.raises(ValueError, match="memory"):
+        net.apply(params, latent, state, query, method="outcome")
+
+    old = NetworkConfig("box", 2, state_dim=3).to_json()
+    del old["memory"]
+    assert NetworkConfig.from_json(old).memory == 0
+    assert initial_carry(NetworkConfig.from_json(old)).memory is None
+    assert "memory_attention" in params["params"]
+    loaded_config, loaded = params_from_bytes(params_to_bytes(config, params))
+    assert loaded_config == config
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(loaded), strict=True):
+        np.testing.assert_array_equal(a, b)

@@ -366,3 +366,31 @@ def test_queries_measure_uniform_designs_of_each_streams_task_and_enter_the_elbo
         likelihoods.append(loss(state.params, jax.random.key(3), windows)[1][2])
     # the queried outcomes add their (negative) log-likelihood to the decoded one
     assert float(likelihoods[1]) < float(likelihoods[0])
+
+
+def test_a_network_with_memory_trains_and_caches_each_tasks_observations():
+    """With ``NetworkConfig.memory`` the cached carries remember the task so far (whole-task
+    segments: the carry before step i's input holds inputs 1..i-1) and the losses fall."""
+    family = continuous_family(priors=("fourier",), dims=(1, 2), horizon=10)
+    net = NetworkConfig(
+        family.action_kind, family.action_dim, family.state_dim, **TINY_NET, memory=10
+    )
+    config = dataclasses.replace(
+        TINY, burn_in=0, unroll_window=7, decode_window=4, buffer_age=1, query_points=4
+    )
+    alg = VariBAsED(net, family, config)
+    state = alg.init(jax.random.key(0))
+    history = []
+    for _ in range(8):
+        state, metrics = alg.iterate(state)
+        history.append(jax.device_get(metrics))
+    log_likelihood = np.array([m.log_likelihood for m in history])
+    assert np.all(np.isfinite([m.loss for m in history]))
+    assert log_likelihood[-2:].mean() > log_likelihood[:2].mean()
+    data = jax.device_get(state.buffer.data)
+    assert np.all(data.reset[:, 0]) and not np.any(data.reset[:, 1:])
+    memory = data.carry.memory
+    assert np.all(memory.count[:, 1:] == np.arange(9))
+    last = (memory.count[:, 2:] - 1) % 10
+    written = np.take_along_axis(memory.outcomes[:, 2:], last[..., None], axis=-1)[..., 0]
+    np.testing.assert_allclose(written, data.input_outcome[:, 1:-1], rtol=1e-6)
