@@ -106,6 +106,9 @@ def train(
     hosted_frame: bool = typer.Option(
         False, help="train in the hosted data frame of --init-from's card (varibased)"
     ),
+    memory: int = typer.Option(
+        0, help="observations the outcome decoder attends over (0: none; VariBAsED)"
+    ),
 ) -> None:
     """Train a shipped agent; writes its checkpoint and model card to agents/checkpoints/."""
     if agent not in TRAINABLE:
@@ -132,6 +135,7 @@ def train(
         learning_rate=learning_rate,
         decay=decay,
         hosted_frame=hosted_frame,
+        memory=memory,
     )
     typer.echo(f"checkpoint written to {path}")
 

@@ -184,6 +184,7 @@ def train(
     learning_rate: float | None = None,
     decay: bool = False,
     hosted_frame: bool = False,
+    memory: int = 0,
 ) -> Path:
     """Train ``agent`` for ``steps`` env steps (or ``minutes`` of wall time, whichever comes
     first); returns the checkpoint path. Held-out regret every ``eval_every`` iterations.
@@ -193,7 +194,9 @@ def train(
     agent's card still gives its whole training time. ``learning_rate`` replaces the
     preset's; ``decay`` cosine-decays it to a tenth over the ``steps`` of this run.
     ``hosted_frame`` (with an ``init_from`` whose card has an ``outcome_reference``) trains
-    and evaluates in the data frame the hosted agent uses, and keeps that reference."""
+    and evaluates in the data frame the hosted agent uses, and keeps that reference.
+    ``memory`` gives the outcome decoder that many remembered observations to attend over
+    (``NetworkConfig.memory``; 0 keeps the preset's network)."""
     console = Console(stderr=True)
     # Compiling the training step dominates short runs on a CPU: keep compiled executables.
     jax.config.update("jax_compilation_cache_dir", str(Path(work_dir) / "jax-cache"))
@@ -206,6 +209,7 @@ def train(
         learning_rate=config.learning_rate if learning_rate is None else learning_rate,
         decay_updates=iterations * config.updates_per_iteration if decay else 0,
     )
+    network = network | ({"memory": memory} if memory else {})
     net_config = NetworkConfig(family.action_kind, family.action_dim, family.state_dim, **network)
     reference = _init_card(init_from).get("outcome_reference") if hosted_frame else None
     if hosted_frame and reference is None:
@@ -295,6 +299,7 @@ def train(
         learning_rate=learning_rate,
         decay=decay,
         hosted_frame=hosted_frame,
+        memory=memory,
     )
     earlier_wall = warm_start["total_wall_time_s"] if warm_start else 0.0
     card = {
