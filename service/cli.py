@@ -106,8 +106,8 @@ def train(
     hosted_frame: bool = typer.Option(
         False, help="train in the hosted data frame of --init-from's card (varibased)"
     ),
-    memory: int = typer.Option(
-        0, help="observations the outcome decoder attends over (0: none; VariBAsED)"
+    memory: int | None = typer.Option(
+        None, help="observations the outcome decoder attends over (default: the preset's; 0: none)"
     ),
 ) -> None:
     """Train a shipped agent; writes its checkpoint and model card to agents/checkpoints/."""

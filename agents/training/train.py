@@ -93,8 +93,10 @@ def preset(agent: str, particles: int, depth: int) -> tuple[TaskFamily, VariBAsE
         # summary must pair each design with its outcome), a small KL weight, a down-weighted
         # value loss (returns reach tens of standardised units) and 10% uniform designs. The
         # KL weight is 10x the bandit's: a Gaussian outcome carries more per step than a coin.
-        # Eight uniform designs per step are decoded too (``VariBAsEDConfig.query_points``), as
-        # in the fine-tune that made the shipped checkpoint.
+        # Eight uniform designs per step are decoded too (``VariBAsEDConfig.query_points``). The
+        # outcome decoder attends over the task's 20 observations (``NetworkConfig.memory``):
+        # trained from scratch for 45 minutes it reached a held-out regret of 22.1, where the
+        # latent-only decoder reached 25.9 in 54 minutes (24 from scratch, 30 fine-tuning).
         config = VariBAsEDConfig(
             envs_per_group=8,
             unroll=20,
@@ -111,7 +113,7 @@ def preset(agent: str, particles: int, depth: int) -> tuple[TaskFamily, VariBAsE
             explore=0.1,
             query_points=8,
         )
-        return continuous_family(), config, CPU_NETWORK | {"mix_widths": (64,)}
+        return continuous_family(), config, CPU_NETWORK | {"mix_widths": (64,), "memory": 20}
     raise ValueError(f"no training preset for agent {agent!r}; known: varibased, varibased-bandit")
 
 
@@ -184,7 +186,7 @@ def train(
     learning_rate: float | None = None,
     decay: bool = False,
     hosted_frame: bool = False,
-    memory: int = 0,
+    memory: int | None = None,
 ) -> Path:
     """Train ``agent`` for ``steps`` env steps (or ``minutes`` of wall time, whichever comes
     first); returns the checkpoint path. Held-out regret every ``eval_every`` iterations.
@@ -195,8 +197,8 @@ def train(
     preset's; ``decay`` cosine-decays it to a tenth over the ``steps`` of this run.
     ``hosted_frame`` (with an ``init_from`` whose card has an ``outcome_reference``) trains
     and evaluates in the data frame the hosted agent uses, and keeps that reference.
-    ``memory`` gives the outcome decoder that many remembered observations to attend over
-    (``NetworkConfig.memory``; 0 keeps the preset's network)."""
+    ``memory`` replaces the preset's number of remembered observations the outcome decoder
+    attends over (``NetworkConfig.memory``; 0: none)."""
     console = Console(stderr=True)
     # Compiling the training step dominates short runs on a CPU: keep compiled executables.
     jax.config.update("jax_compilation_cache_dir", str(Path(work_dir) / "jax-cache"))
@@ -209,7 +211,7 @@ def train(
         learning_rate=config.learning_rate if learning_rate is None else learning_rate,
         decay_updates=iterations * config.updates_per_iteration if decay else 0,
     )
-    network = network | ({"memory": memory} if memory else {})
+    network = network if memory is None else network | {"memory": memory}
     net_config = NetworkConfig(family.action_kind, family.action_dim, family.state_dim, **network)
     reference = _init_card(init_from).get("outcome_reference") if hosted_frame else None
     if hosted_frame and reference is None:
