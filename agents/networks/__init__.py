@@ -5,6 +5,8 @@
   ``apply(params, carry, xs, resets)``.
 - ``heads``: MLP embeddings, the diagonal-Gaussian belief, tanh-Gaussian / categorical /
   Gaussian distribution helpers.
+- ``memory``: the observations a carry can remember and the outcome decoder's attention
+  over them (``NetworkConfig.memory``).
 - ``model``: ``BeliefAgentNet`` (embeddings -> sequence model -> belief -> policy, value,
   outcome, next-state and candidate heads), ``NetworkConfig``, checkpoint bytes.
 """
