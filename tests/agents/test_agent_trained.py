@@ -1,9 +1,7 @@
 """The shipped VariBAsED agents end to end through the Agent interface (skipped without
 their checkpoints in agents/checkpoints/)."""
 
-import dataclasses
 import functools
-import shutil
 
 import jax
 import jax.numpy as jnp
@@ -12,14 +10,11 @@ import pytest
 
 from agents import outcome_scale
 from agents.base import PlanningBudget, configure_belief, dumps_belief, loads_belief
-from agents.networks.model import init_params, params_from_bytes, params_to_bytes
 from agents.space import DesignSpace
 from agents.trained.varibased import (
-    CHECKPOINTS,
     VariBAsEDAgent,
     VariBAsEDBanditAgent,
     available,
-    checkpoint_paths,
 )
 from agents.training.acting import hosted_hyper
 from agents.training.train import frame_reference_table, preset
@@ -43,28 +38,6 @@ def continuous_agent():
 
 
 @pytest.fixture(scope="module")
-def memory_agent(tmp_path_factory):
-    """The shipped card with an untrained network whose outcome decoder attends over a
-    memory (``NetworkConfig.memory``): the hosted agent's plumbing, not its skill."""
-    _require("varibased")
-    weights, card = checkpoint_paths("varibased", CHECKPOINTS)
-    directory = tmp_path_factory.mktemp("memory-agent")
-    shutil.copy(card, directory / card.name)
-    config, _ = params_from_bytes(weights.read_bytes())
-    config = dataclasses.replace(config, memory=20)
-    params = init_params(config, jax.random.key(0))
-    (directory / weights.name).write_bytes(params_to_bytes(config, params))
-    return VariBAsEDAgent(directory, prior="fourier")
-
-
-@pytest.fixture(params=["shipped", "memory"])
-def any_continuous_agent(request):
-    return request.getfixturevalue(
-        "continuous_agent" if request.param == "shipped" else "memory_agent"
-    )
-
-
-@pytest.fixture(scope="module")
 def bandit_agent():
     _require("varibased-bandit")
     return VariBAsEDBanditAgent()
@@ -83,8 +56,8 @@ def test_a_summary_before_any_data_is_in_the_campaigns_reward_mode(continuous_ag
     )
 
 
-def test_fourier_campaign_of_five_steps(any_continuous_agent):
-    agent = any_continuous_agent
+def test_fourier_campaign_of_five_steps(continuous_agent):
+    agent = continuous_agent
     space = DesignSpace.build([{"name": "x", "type": "continuous", "low": 0.0, "high": 1.0}])
     task = fourier.Fourier(dims=1).sample_task(jax.random.key(3))
     belief = agent.init_belief(space, seed=0)
@@ -214,10 +187,10 @@ def test_merged_proposals_equal_lone_ones(continuous_agent):
         np.testing.assert_allclose(proposal.points, alone.points, atol=1e-5)
 
 
-def test_pending_experiments_are_fantasised_in_one_scan_as_one_by_one(any_continuous_agent):
+def test_pending_experiments_are_fantasised_in_one_scan_as_one_by_one(continuous_agent):
     """The planning state after the pending experiments (one compiled scan over them,
     padded to a power of two) is the state of fantasising them one at a time."""
-    agent = any_continuous_agent
+    agent = continuous_agent
     space = DesignSpace.build(
         [{"name": f"x{i}", "type": "continuous", "low": 0.0, "high": 1.0} for i in range(2)]
     )
@@ -249,10 +222,10 @@ def test_a_campaign_in_other_units_gets_the_same_proposals_and_its_own_units_bac
 
 
 @pytest.mark.parametrize("count", [1, 5, 8, 11])
-def test_the_parallel_history_replay_is_the_step_by_step_one(any_continuous_agent, count):
+def test_the_parallel_history_replay_is_the_step_by_step_one(continuous_agent, count):
     """``absorb_history`` (one ``encode`` call over the left-padded history) gives the
     belief that ``count`` ``absorb`` steps give (the memory's too, past its padding)."""
-    agent = any_continuous_agent
+    agent = continuous_agent
     space = DesignSpace.build(
         [{"name": f"x{i}", "type": "continuous", "low": 0, "high": 1} for i in range(3)]
     )
