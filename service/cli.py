@@ -109,11 +109,6 @@ def train(
     memory: int | None = typer.Option(
         None, help="observations the outcome decoder attends over (default: the preset's; 0: none)"
     ),
-    belief_memory: bool | None = typer.Option(
-        None,
-        "--belief-memory/--no-belief-memory",
-        help="the belief head reads that memory too (default: the preset's)",
-    ),
 ) -> None:
     """Train a shipped agent; writes its checkpoint and model card to agents/checkpoints/."""
     if agent not in TRAINABLE:
@@ -141,7 +136,6 @@ def train(
         decay=decay,
         hosted_frame=hosted_frame,
         memory=memory,
-        belief_memory=belief_memory,
     )
     typer.echo(f"checkpoint written to {path}")
 

@@ -13,10 +13,6 @@ Update rule (``remember``), the same in one step, in a window and in the planner
 reset the memory empties and the input (a task's empty first input) is not kept; any other
 input is the previous action and its outcome, and is written to slot ``count % slots``.
 Attention is invariant to slot order, so the ring is never rotated.
-
-``MemoryPooling`` sums the whole memory into one vector for the belief head, so the latent's
-mean and spread can read the observations too, not only the sequence model's summary (the
-latent path of a neural process: a masked mean of embedded pairs).
 """
 
 from __future__ import annotations
@@ -36,8 +32,8 @@ class Memory(NamedTuple):
     count: jax.Array  # [] observations written since the last reset (int32)
 
     def valid(self) -> jax.Array:
-        """[..., slots] bool: slots holding an observation."""
-        return jnp.arange(self.outcomes.shape[-1]) < self.count[..., None]
+        """[slots] bool: slots holding an observation."""
+        return jnp.arange(self.outcomes.shape[-1]) < self.count
 
 
 def empty_memory(slots: int, action_dim: int) -> Memory:
@@ -92,17 +88,3 @@ class MemoryAttention(nn.Module):
             num_heads=self.heads, qkv_features=self.widths[-1], out_features=self.widths[-1]
         )(query, keys, values, mask=valid[None, None, :])[0]
         return jnp.where(jnp.any(valid), readout, 0.0)
-
-
-class MemoryPooling(nn.Module):
-    """The masked mean of the embedded (action, outcome) pairs, over the slot axis (leading
-    axes are batch); zero with nothing remembered."""
-
-    widths: tuple[int, ...] = (64, 32)
-
-    @nn.compact
-    def __call__(self, memory: Memory) -> jax.Array:
-        pairs = jnp.concatenate([memory.actions, memory.outcomes[..., None]], -1)
-        embedded = MLP(self.widths)(pairs)
-        weights = memory.valid().astype(embedded.dtype)[..., None]
-        return (embedded * weights).sum(-2) / jnp.maximum(weights.sum(-2), 1.0)

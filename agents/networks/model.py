@@ -7,8 +7,7 @@ Unbatched shapes below (``vmap`` adds batch axes):
 - ``encode_step(carry, action [A], outcome [], state [S], reset [])`` -> ``(carry, belief)``
   consumes the previous action and its outcome together with the current state (embedded
   apart, then optionally mixed by one MLP, ``mix_widths``) and returns the belief
-  ``b_q(M | phi_t)`` used to choose the next action (with ``belief_memory``, read from the
-  sequence model's output and a pooling of the memory after the input);
+  ``b_q(M | phi_t)`` used to choose the next action;
 - ``encode(carry, actions [T, A], outcomes [T], states [T, S], resets [T])`` is the same over
   a window, resets included, in one scan;
 - ``policy(latent [L], state [S])`` -> box ``Gaussian`` (pre-tanh) or categorical logits [A];
@@ -37,14 +36,7 @@ import jax
 import jax.numpy as jnp
 
 from agents.networks.heads import LOG_STD_MAX, LOG_STD_MIN, MLP, Gaussian, GaussianHead, ScalarHead
-from agents.networks.memory import (
-    Memory,
-    MemoryAttention,
-    MemoryPooling,
-    empty_memory,
-    remember,
-    remember_all,
-)
+from agents.networks.memory import Memory, MemoryAttention, empty_memory, remember, remember_all
 from agents.networks.sequence import SEQUENCE_MODELS, Carry
 
 ActionKind = Literal["box", "categorical"]
@@ -70,13 +62,6 @@ class NetworkConfig:
     # Observations the outcome decoder attends over (0: none, the source's layout, where it
     # reads the latent alone); at least the horizon, so a whole task is remembered.
     memory: int = 0
-    # The belief head also reads a pooling of that memory (``MemoryPooling``), not only the
-    # sequence model's summary, so the latent's spread can see the observations.
-    belief_memory: bool = False
-
-    def __post_init__(self):
-        if self.belief_memory and not self.memory:
-            raise ValueError("belief_memory needs a memory (NetworkConfig.memory > 0)")
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)
@@ -135,8 +120,6 @@ class BeliefAgentNet(nn.Module):
         self.candidate_head = ScalarHead(c.head_widths)
         if c.memory:
             self.memory_attention = MemoryAttention(c.embed_widths)
-        if c.belief_memory:
-            self.memory_pooling = MemoryPooling(c.embed_widths)
 
     def _inputs(self, action, outcome, state):
         joined = jnp.concatenate(
@@ -149,11 +132,7 @@ class BeliefAgentNet(nn.Module):
         )
         return self.mix_inputs(joined)
 
-    def _belief(self, hidden: jax.Array, memory: Memory | None) -> Gaussian:
-        """The belief after an input, from the sequence model's output and (with
-        ``belief_memory``) the memory after that input."""
-        if self.config.belief_memory:
-            hidden = jnp.concatenate([hidden, self.memory_pooling(memory)], axis=-1)
+    def _belief(self, hidden: jax.Array) -> Gaussian:
         mean, log_std = jnp.split(self.belief_head(hidden), 2, axis=-1)
         return Gaussian(mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX))
 
@@ -161,15 +140,15 @@ class BeliefAgentNet(nn.Module):
         inputs = self._inputs(action, outcome, state)
         sequence, hidden = self.sequence_model.step(carry.sequence, inputs, reset)
         memory = None if carry.memory is None else remember(carry.memory, action, outcome, reset)
-        return NetCarry(sequence, memory), self._belief(hidden, memory)
+        return NetCarry(sequence, memory), self._belief(hidden)
 
     def encode(self, carry: NetCarry, actions, outcomes, states, resets):
         inputs = self._inputs(actions, outcomes, states)
         sequence, hidden = self.sequence_model(carry.sequence, inputs, resets)
-        memory = per_step = carry.memory
+        memory = carry.memory
         if memory is not None:
-            memory, per_step = remember_all(memory, actions, outcomes, resets)
-        return NetCarry(sequence, memory), self._belief(hidden, per_step)
+            memory = remember_all(memory, actions, outcomes, resets)[0]
+        return NetCarry(sequence, memory), self._belief(hidden)
 
     def _context(self, latent, state):
         return jnp.concatenate([latent, self.embed_state(state)], axis=-1)

@@ -187,7 +187,6 @@ def train(
     decay: bool = False,
     hosted_frame: bool = False,
     memory: int | None = None,
-    belief_memory: bool | None = None,
 ) -> Path:
     """Train ``agent`` for ``steps`` env steps (or ``minutes`` of wall time, whichever comes
     first); returns the checkpoint path. Held-out regret every ``eval_every`` iterations.
@@ -199,8 +198,7 @@ def train(
     ``hosted_frame`` (with an ``init_from`` whose card has an ``outcome_reference``) trains
     and evaluates in the data frame the hosted agent uses, and keeps that reference.
     ``memory`` replaces the preset's number of remembered observations the outcome decoder
-    attends over (``NetworkConfig.memory``; 0: none), and ``belief_memory`` whether the
-    belief head reads that memory too (``NetworkConfig.belief_memory``)."""
+    attends over (``NetworkConfig.memory``; 0: none)."""
     console = Console(stderr=True)
     # Compiling the training step dominates short runs on a CPU: keep compiled executables.
     jax.config.update("jax_compilation_cache_dir", str(Path(work_dir) / "jax-cache"))
@@ -214,7 +212,6 @@ def train(
         decay_updates=iterations * config.updates_per_iteration if decay else 0,
     )
     network = network if memory is None else network | {"memory": memory}
-    network = network if belief_memory is None else network | {"belief_memory": belief_memory}
     net_config = NetworkConfig(family.action_kind, family.action_dim, family.state_dim, **network)
     reference = _init_card(init_from).get("outcome_reference") if hosted_frame else None
     if hosted_frame and reference is None:
@@ -305,7 +302,6 @@ def train(
         decay=decay,
         hosted_frame=hosted_frame,
         memory=memory,
-        belief_memory=belief_memory,
     )
     earlier_wall = warm_start["total_wall_time_s"] if warm_start else 0.0
     card = {

@@ -151,10 +151,8 @@ def test_input_mixing_is_optional_and_old_configs_load_without_it():
     assert NetworkConfig.from_json(mixed_config.to_json()) == mixed_config
 
 
-def _memory_net(slots=4, belief_memory=False):
-    config = NetworkConfig(
-        "box", 2, 3, num_layers=1, features=8, memory=slots, belief_memory=belief_memory
-    )
+def _memory_net(slots=4):
+    config = NetworkConfig("box", 2, state_dim=3, num_layers=1, features=8, memory=slots)
     return config, BeliefAgentNet(config), init_params(config, jax.random.key(0))
 
 
@@ -223,37 +221,3 @@ def test_the_outcome_decoder_attends_to_the_memory():
     assert loaded_config == config
     for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(loaded), strict=True):
         np.testing.assert_array_equal(a, b)
-
-
-def test_the_belief_reads_the_memory_alike_in_a_step_and_a_window():
-    """With ``belief_memory`` the belief after each input also reads the memory after it,
-    the same in one scan as step by step, resets included; it needs a memory to read."""
-    config, net, params = _memory_net(slots=4, belief_memory=True)
-    actions = jax.random.uniform(jax.random.key(1), (T, 2))
-    outcomes = jax.random.normal(jax.random.key(2), (T,))
-    states = jnp.zeros((T, 3))
-    start = initial_carry(config)
-
-    def beliefs(params, resets):
-        return net.apply(params, start, actions, outcomes, states, resets, method="encode")[1]
-
-    def one(carry, inputs):
-        return net.apply(params, carry, *inputs, method="encode_step")
-
-    for resets in RESET_PATTERNS:
-        window = beliefs(params, resets)
-        stepped = jax.lax.scan(one, start, (actions, outcomes, states, resets))[1]
-        for a, b in zip(window, stepped, strict=True):
-            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
-    # The pooling enters every belief with something remembered; an empty memory (after the
-    # resets at 0 and 7) pools to zero, so there other pooling parameters change nothing.
-    resets = RESET_PATTERNS[1]
-    pooling = jax.tree.map(lambda x: x + 0.5, params["params"]["memory_pooling"])
-    other = {"params": {**params["params"], "memory_pooling": pooling}}
-    moved = np.abs(np.asarray(beliefs(other, resets).mean - beliefs(params, resets).mean))
-    moved = moved.max(axis=-1)  # [T]
-    assert moved[[0, 7]].max() == 0.0
-    assert np.delete(moved, [0, 7]).min() > 1e-4
-    assert "memory_pooling" in params["params"]
-    with pytest.raises(ValueError, match="belief_memory"):
-        NetworkConfig("box", 2, 3, belief_memory=True)
