@@ -3,9 +3,9 @@
 Two ``agents.json`` files (``benchmarks/agents.py``) that ran the same cells on the same seed
 hold regrets of the same held-out tasks, so a change of checkpoint is judged by the per-task
 differences (new - old), which cancel the spread between tasks that unpaired intervals carry.
-For every row both files hold (agent, reward mode, prior, dims or arms) it reports the mean
-difference of cumulative and of final simple regret with 99% BCa intervals, and the verdict
-the cumulative-regret interval gives: ``better`` (below 0), ``worse`` (above 0) or ``tie``.
+For every row both files hold (agent and reward mode, prior, dims or arms, steps) it reports
+the mean difference of cumulative and of final simple regret with 99% BCa intervals, and the
+verdict the cumulative-regret interval gives: ``better`` (below 0), ``worse`` (above 0) or ``tie``.
 Rows whose seed or task count differ are not paired and are refused.
 
     git show HEAD:benchmarks/results/agents.json > /tmp/before.json
@@ -28,11 +28,16 @@ from rich.table import Table
 from benchmarks.stats import mean_summary
 
 MEASURES = ("cumulative_regret", "final_simple_regret")
+KEY_FIELDS = ("agent", "prior", "dims", "arms", "steps")  # what makes two rows one cell
 
 
 def _row_key(row: dict[str, Any]) -> tuple:
-    size = row["dims"] if row.get("dims") is not None else row.get("arms")
-    return row["agent"], row["prior"], size, row["steps"]
+    return tuple(row.get(field) for field in KEY_FIELDS)
+
+
+def _cell(entry: dict[str, Any]) -> str:
+    size = f"k={entry['arms']}" if entry["arms"] is not None else f"D={entry['dims']}"
+    return f"{entry['prior']} {size} T={entry['steps']}"
 
 
 def compare(before: dict[str, Any], after: dict[str, Any], agents: tuple[str, ...] = ()) -> list:
@@ -50,7 +55,7 @@ def compare(before: dict[str, Any], after: dict[str, Any], agents: tuple[str, ..
                 f"{key}: seed/tasks {old['seed']}/{old['tasks']} against "
                 f"{row['seed']}/{row['tasks']}, so the tasks are not the same"
             )
-        entry: dict[str, Any] = dict(zip(("agent", "prior", "size", "steps"), key, strict=True))
+        entry: dict[str, Any] = dict(zip(KEY_FIELDS, key, strict=True))
         for measure in MEASURES:
             new, base = (np.asarray(r["per_task"][measure], float) for r in (row, old))
             entry[measure] = {"before": float(base.mean()), "after": float(new.mean())}
@@ -77,7 +82,7 @@ def comparison_table(entries: list) -> Table:
                 f"{m['before']:.4g} -> {m['after']:.4g}",
                 f"{d['mean']:+.3g} [{d['lo']:+.3g}, {d['hi']:+.3g}]",
             ]
-        table.add_row(escape(e["agent"]), f"{e['prior']} {e['size']}", *cells, e["verdict"])
+        table.add_row(escape(e["agent"]), _cell(e), *cells, e["verdict"])
     return table
 
 

@@ -10,10 +10,10 @@ from benchmarks import compare
 TASKS = 40
 
 
-def _row(agent, regrets, seed=7, dims=1):
+def _row(agent, regrets, seed=7, dims=1, arms=None):
     regrets = np.asarray(regrets, float)
     return {
-        "agent": agent, "prior": "fourier", "dims": dims, "arms": None, "steps": 20,
+        "agent": agent, "prior": "fourier", "dims": dims, "arms": arms, "steps": 20,
         "seed": seed, "tasks": regrets.size,
         "per_task": {"cumulative_regret": regrets.tolist(),
                      "final_simple_regret": (regrets / 10).tolist()},
@@ -24,11 +24,13 @@ def test_paired_differences_judge_a_change_the_spread_between_tasks_would_hide()
     rng = np.random.default_rng(0)
     base = rng.exponential(10.0, TASKS)  # tasks differ far more than the change
     shift = rng.normal(-0.5, 0.1, TASKS)
-    before = {"results": [_row("varibased", base), _row("gp-ucb", base, dims=2)]}
+    before = {"results": [_row("varibased", base), _row("gp-ucb", base, dims=2),
+                          _row("varibased", base, arms=3)]}  # fmt: skip
     after = {"results": [_row("varibased", base + shift), _row("gp-ucb", base, dims=2),
-                         _row("varibased", base, dims=4)]}  # fmt: skip
-    entries = compare.compare(before, after)
-    assert [(e["agent"], e["size"]) for e in entries] == [("varibased", 1), ("gp-ucb", 2)]
+                         _row("varibased", base, dims=4),
+                         _row("varibased", base, arms=2)]}  # fmt: skip
+    entries = compare.compare(before, after)  # the same dims but other arms is another cell
+    assert [(e["agent"], e["dims"]) for e in entries] == [("varibased", 1), ("gp-ucb", 2)]
     better, same = entries
     assert better["verdict"] == "better"
     difference = better["cumulative_regret"]["difference"]
