@@ -3,12 +3,13 @@
 In-prior campaigns are fresh held-out tasks of each agent's training groups (``fourier`` and
 ``gp``, D = 1..4); out-of-prior ones are GP tasks with much shorter length-scales (0.02-0.05
 instead of 0.1-0.5). Each agent's own policy gathers the observations (``rl2``: its PPO
-policy; ``varibased``: its policy prior without the belief-SMC search, the cheap acting the
-calibration uses), and they are scored with ``agents.belief.ood.trace_scores`` and the
-agent's model-card calibration: the score the hosted belief reports after each step (the
-tests check the ring and the trace agree). Reported: AUROC after 5, 10 and 20 observations
-with 99% BCa intervals, and the oracle reference (the rough prior's GP evidence against the
-training prior's, which knows the other prior: the ceiling for these data).
+policy; ``varibased``: its planner's prior, the policy head mixed with uniform draws, without
+the belief-SMC search, the cheap acting the calibration uses), and they are scored with
+``agents.belief.ood.trace_scores`` and the agent's model-card calibration: the score the
+hosted belief reports after each step (the tests check the ring and the trace agree).
+Reported: AUROC after 5, 10 and 20 observations with 99% BCa intervals, and the oracle
+reference (the rough prior's GP evidence against the training prior's, which knows the
+other prior: the ceiling for these data).
 
     python -m benchmarks.ood [--campaigns 128] [--out benchmarks/results]
 """
@@ -62,7 +63,7 @@ def rl2_observations(agent: RL2Agent, family: TaskFamily, per_group: int, seed: 
 
 
 def varibased_observations(agent: VariBAsEDAgent, family: TaskFamily, per_group: int, seed: int):
-    planning = BeliefPlanning(agent.net, family)
+    planning = BeliefPlanning(agent.net, family, agent.uniform_share)  # the hosted rule
     smc = VariBAsEDConfig(**agent.card["hyperparameters"]).smc()
     task_keys = jax.random.split(jax.random.key(seed), per_group)
     campaigns = surprise(planning, smc, agent.params, task_keys, jax.random.key(seed + 1))

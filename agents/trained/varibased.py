@@ -15,7 +15,8 @@ one compiled sequence-model step. ``propose`` fantasises pending
 experiments and earlier batch items with outcomes sampled from the agent's own predictive,
 then plans with belief-SMC; the root estimate's most probable atom is proposed in a box,
 its arm with the most mass among arms. Over a pool the atoms are unused candidates drawn by
-the policy density (repeats within one imagined path are allowed).
+the policy density (repeats within one imagined path are allowed). ``varibased`` draws a
+tenth of its prior atoms uniformly from the design space instead (``uniform_share``).
 """
 
 from __future__ import annotations
@@ -49,7 +50,7 @@ from agents.planning.batch import absorb_live, padded_rows
 from agents.planning.model import Model
 from agents.planning.smc import SMCConfig, run_smc
 from agents.space import DesignSpace
-from agents.training.belief_model import BeliefPlanning, HyperState
+from agents.training.belief_model import BeliefPlanning, HyperState, uniform_mixture
 from agents.training.tasks import (
     BELIEF_FEATURES,
     Group,
@@ -106,13 +107,17 @@ def smc_config(budget: PlanningBudget, default: PlanningBudget) -> SMCConfig:
 
 def pool_model(planning: BeliefPlanning) -> Model:
     """Plan over a finite pool: ``params = (net_params, pool [N, A], free [N] bool)``,
-    actions are candidate indices drawn by the policy density over the free candidates."""
+    actions are candidate indices drawn by the policy density over the free candidates (mixed
+    with a uniform draw by the planning's ``uniform_share``, as in a box)."""
 
     def logits(params, state):
         net_params, pool, free = params
         dist = planning.policy(net_params, state)
         scores = jax.vmap(box_log_prob, (None, 0, None))(dist, pool, state.features.mask)
-        return jnp.where(free, scores, -jnp.inf)
+        log_policy = jax.nn.log_softmax(jnp.where(free, scores, -jnp.inf))
+        log_uniform = -jnp.log(jnp.sum(free))
+        mixed = uniform_mixture(log_policy, log_uniform, planning.uniform_share)
+        return jnp.where(free, mixed, -jnp.inf)
 
     def sample_actions(params, key, state, num):
         return jax.random.categorical(key, logits(params, state), shape=(num,))
@@ -136,6 +141,8 @@ class _Trained(Agent):
     # What the belief keeps for the OOD score; part of the version, since a snapshot of
     # another layout must be replayed.
     ood_keys: ClassVar[tuple[str, ...]] = ("nll",)
+    # The share of the planner's prior atoms drawn uniformly (``BeliefPlanning``).
+    uniform_share: ClassVar[float] = 0.0
 
     def __init__(self, directory: Path = CHECKPOINTS, prior: str | None = None):
         weights, card_path = checkpoint_paths(self.checkpoint, Path(directory))
@@ -143,7 +150,7 @@ class _Trained(Agent):
         net_config, self.params = params_from_bytes(weights.read_bytes())
         self.family = family_from_json(self.card["prior"])
         self.net = BeliefAgentNet(net_config)
-        self.planning = BeliefPlanning(self.net, self.family)
+        self.planning = BeliefPlanning(self.net, self.family, self.uniform_share)
         self.pool_model = pool_model(self.planning)
         self.prior = prior or self.family.groups[0].prior
         self.ood = self.card["ood_statistics"]
@@ -437,6 +444,11 @@ class VariBAsEDAgent(_Trained):
     description = "meta-trained belief model (S5, Gaussian belief) + belief-SMC planner"
     design_spaces = "1-4 continuous/integer parameters, or a pool of such candidates"
     ood_keys = ood.RING_KEYS  # the GP-evidence score of ``agents.belief.ood``
+    # Chosen on validation tasks (seed 4242, 128 per cell, cumulative mode) among 0, 0.1,
+    # 0.25 and 0.5: 0.1 cut the mean cumulative regret of 1-D campaigns by 1.3 (a quarter of
+    # them had settled on a local optimum the policy head kept pointing at), and tied at D=2
+    # and D=4. It is also the share of uniform actions the training acted with.
+    uniform_share = 0.1
 
     def unsupported_reason(self, space: DesignSpace) -> str | None:
         if any(p.type == "categorical" for p in space.parameters):

@@ -52,6 +52,13 @@ def expected_improvement(dist: Gaussian, best: jax.Array) -> jax.Array:
     return (dist.mean - best) * norm.cdf(z) + std * norm.pdf(z)
 
 
+def uniform_mixture(log_policy: jax.Array, log_uniform: jax.Array, share: float) -> jax.Array:
+    """log((1 - share) * policy + share * uniform) from the two log-densities."""
+    if share == 0.0:
+        return log_policy
+    return jnp.logaddexp(jnp.log1p(-share) + log_policy, jnp.log(share) + log_uniform)
+
+
 class BeliefPlanning:
     """Network + family bundle: the planner ``Model`` and the functions acting needs.
 
@@ -59,8 +66,13 @@ class BeliefPlanning:
     jit argument hashed by identity.
     """
 
-    def __init__(self, net: BeliefAgentNet, family: TaskFamily):
-        self.net, self.family = net, family
+    def __init__(self, net: BeliefAgentNet, family: TaskFamily, uniform_share: float = 0.0):
+        """``uniform_share``: the share of the planner's prior atoms drawn uniformly from the
+        design space instead of from the policy head, a defensive mixture that keeps the
+        search looking beyond where a confident (and possibly wrong) policy points."""
+        if not 0.0 <= uniform_share < 1.0:
+            raise ValueError(f"uniform_share must lie in [0, 1), got {uniform_share}")
+        self.net, self.family, self.uniform_share = net, family, uniform_share
         self.model: Model = network_model(
             self._sample_actions, self._log_prior, self._value, self._imagine, discount=1.0
         )
@@ -164,6 +176,21 @@ class BeliefPlanning:
         return self.net.apply(params, state.belief.mean, self.features(state), method="policy")
 
     def _sample_actions(self, params, key, state: HyperState, num: int):
+        if self.uniform_share == 0.0:
+            return self._policy_actions(params, key, state, num)
+        policy_key, uniform_key, share_key = jax.random.split(key, 3)
+        policy = self._policy_actions(params, policy_key, state, num)
+        mask = state.features.mask
+        if self.family.action_kind == "box":
+            uniform = jax.random.uniform(uniform_key, policy.shape) * mask
+            chosen = jax.random.bernoulli(share_key, self.uniform_share, (num, 1))
+        else:
+            flat = masked_logits(jnp.zeros_like(mask), mask)
+            uniform = jax.random.categorical(uniform_key, flat, shape=(num,))
+            chosen = jax.random.bernoulli(share_key, self.uniform_share, (num,))
+        return jnp.where(chosen, uniform, policy)
+
+    def _policy_actions(self, params, key, state: HyperState, num: int):
         dist = self.policy(params, state)
         mask = state.features.mask
         if self.family.action_kind == "box":
@@ -175,8 +202,11 @@ class BeliefPlanning:
         dist = self.policy(params, state)
         mask = state.features.mask
         if self.family.action_kind == "box":
-            return box_log_prob(dist, action, mask)
-        return jax.nn.log_softmax(masked_logits(dist, mask))[action]
+            # The uniform density on the unit cube of the live dims is 1.
+            return uniform_mixture(box_log_prob(dist, action, mask), 0.0, self.uniform_share)
+        log_uniform = jnp.where(mask[action] > 0, -jnp.log(jnp.sum(mask)), -jnp.inf)
+        log_policy = jax.nn.log_softmax(masked_logits(dist, mask))[action]
+        return uniform_mixture(log_policy, log_uniform, self.uniform_share)
 
     def _value(self, params, state: HyperState):
         return self.net.apply(params, state.belief.mean, self.features(state), method="value")

@@ -129,6 +129,29 @@ def test_batches_with_pending_experiments_and_pools(continuous_agent):
     np.testing.assert_allclose(proposal.points, pool.pool[index])
 
 
+def test_pool_atoms_mix_the_policy_density_with_a_uniform_draw(continuous_agent):
+    """Over a pool the planner's prior is the policy density over the unused candidates mixed
+    with a uniform draw over them (``uniform_share``): a used candidate has no mass, every
+    unused one at least its uniform share."""
+    agent = continuous_agent
+    rng = np.random.default_rng(3)
+    candidates = [{"x0": float(a), "x1": float(b)} for a, b in rng.uniform(0, 1, (12, 2))]
+    space = DesignSpace.build(
+        [{"name": f"x{i}", "type": "continuous", "low": 0.0, "high": 1.0} for i in range(2)],
+        candidates,
+    )
+    hyper = agent._hyper(agent.init_belief(space, seed=0))
+    free = np.ones(12, bool)
+    free[[1, 4]] = False
+    params = (agent.params, agent.action_vector(space, space.pool), free)
+    log_prior = jax.vmap(agent.pool_model.log_prior, (None, None, 0))
+    probs = np.exp(np.asarray(log_prior(params, hyper, jnp.arange(12))))
+    assert agent.uniform_share > 0
+    assert probs[~free].sum() == 0.0
+    np.testing.assert_allclose(probs.sum(), 1.0, atol=1e-5)
+    assert probs[free].min() >= agent.uniform_share / free.sum() - 1e-6
+
+
 def test_three_arm_bandit_campaign(bandit_agent):
     agent = bandit_agent
     space = DesignSpace.build([{"name": "arm", "type": "categorical", "choices": ["a", "b", "c"]}])

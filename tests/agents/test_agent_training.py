@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from agents import outcome_scale
-from agents.networks.model import BeliefAgentNet, NetworkConfig, params_from_bytes
+from agents.networks.model import BeliefAgentNet, NetworkConfig, init_params, params_from_bytes
 from agents.training import buffer as replay
 from agents.training.acting import bandit_belief_gap
 from agents.training.belief_model import BeliefPlanning
@@ -290,6 +290,47 @@ def test_decision_adds_up_atoms_that_repeat_an_arm():
     box = BeliefPlanning(None, continuous_family())
     points = jnp.array([[0.1, 0.2, 0.3, 0.4], [0.9, 0.8, 0.7, 0.6]])
     np.testing.assert_array_equal(box.decision(points, jnp.array([0.3, 0.7])), points[1])
+
+
+@pytest.mark.parametrize("kind", ["box", "arms"])
+def test_uniform_share_mixes_the_prior_atoms_and_their_density(kind):
+    """With ``uniform_share`` the planner's prior atoms mix the policy head's draws with
+    uniform ones, and ``log_prior`` is that mixture's density: the frequencies of many atoms
+    match it, and a masked arm is never drawn."""
+    if kind == "box":
+        family = continuous_family(priors=("fourier",), dims=(1,), horizon=6)
+    else:
+        family = bandit_family(arms=(2, 3), horizon=10)
+    net = NetworkConfig(family.action_kind, family.action_dim, family.state_dim, **TINY_NET)
+    params = init_params(net, jax.random.key(0))
+    plain = BeliefPlanning(BeliefAgentNet(net), family)
+    mixed = BeliefPlanning(BeliefAgentNet(net), family, uniform_share=0.3)
+    state = plain.initial(params, family.groups[0], 0.0)  # 1 parameter, or 2 of 3 arms
+    atoms = np.asarray(mixed.model.sample_actions(params, jax.random.key(1), state, 40_000))
+    if kind == "box":
+        frequency = np.histogram(atoms[:, 0], np.linspace(0.0, 1.0, 11))[0] / len(atoms)
+        grid = (np.arange(10_000) + 0.5) / 10_000
+        points = jnp.asarray(grid[:, None], jnp.float32)
+    else:
+        frequency = np.bincount(atoms, minlength=3) / len(atoms)
+        points = jnp.arange(3)
+    densities = [
+        np.exp(np.asarray(jax.vmap(p.model.log_prior, (None, None, 0))(params, state, points)))
+        for p in (mixed, plain)
+    ]
+    if kind == "box":
+        # Probability per bin of width 0.1, inner bins only: the tanh-Gaussian's density
+        # piles up at the edges, where a midpoint sum misses it.
+        densities = [d.reshape(10, -1).mean(axis=1)[1:-1] / 10 for d in densities]
+        frequency = frequency[1:-1]
+        # The untrained tanh-Gaussian is far from uniform, the mixture less so.
+        assert np.abs(densities[0] - densities[1]).max() > 0.005
+    else:
+        assert frequency[2] == 0.0 and densities[0][2] == 0.0
+        np.testing.assert_allclose(densities[0].sum(), 1.0, atol=1e-5)
+    np.testing.assert_allclose(frequency, densities[0], atol=0.005)
+    with pytest.raises(ValueError, match="uniform_share"):
+        BeliefPlanning(None, family, uniform_share=1.0)
 
 
 def test_training_in_the_hosted_frame_needs_whole_tasks_and_caps_later_outcomes():
