@@ -7,9 +7,9 @@ policy; ``varibased``: its planner's prior, the policy head mixed with uniform d
 the belief-SMC search, the cheap acting the calibration uses), and they are scored with
 ``agents.belief.ood.trace_scores`` and the agent's model-card calibration: the score the
 hosted belief reports after each step (the tests check the ring and the trace agree).
-Reported: AUROC after 5, 10 and 20 observations with 99% BCa intervals, and the oracle
-reference (the rough prior's GP evidence against the training prior's, which knows the
-other prior: the ceiling for these data).
+Reported: AUROC after 5, 10 and 20 observations with 99% BCa intervals, and at the same
+steps the oracle reference (the rough prior's GP evidence against the training prior's,
+which knows the other prior: the ceiling for these data).
 
     python -m benchmarks.ood [--campaigns 128] [--out benchmarks/results]
 """
@@ -71,7 +71,7 @@ def varibased_observations(agent: VariBAsEDAgent, family: TaskFamily, per_group:
 
 
 def evaluate(calibration: dict, in_prior, out_of_prior) -> dict:
-    """AUROC per step of the agent's score, and the oracle's at the last step."""
+    """AUROC per step of the agent's score, and the oracle's."""
     scores = [ood.trace_scores(calibration, *observed) for observed in (in_prior, out_of_prior)]
     result = {"auroc": {}, "campaigns": [len(s) for s in scores]}
     for t in STEPS:
@@ -79,11 +79,11 @@ def evaluate(calibration: dict, in_prior, out_of_prior) -> dict:
         result["auroc"][str(t)] = interval._asdict()
     jagged = np.geomspace(*ROUGH_LENGTHSCALES, ood.LENGTHSCALE_STEPS).tolist()
     ratio = [
-        ood.surprise_per_step(*observed, calibration["lengthscales"])[:, -1]
-        - ood.surprise_per_step(*observed, jagged)[:, -1]
+        ood.surprise_per_step(*observed, calibration["lengthscales"])
+        - ood.surprise_per_step(*observed, jagged)
         for observed in (in_prior, out_of_prior)
     ]
-    result["oracle_auroc"] = auroc(*ratio)
+    result["oracle_auroc"] = {str(t): auroc(*(r[:, t - 1] for r in ratio)) for t in STEPS}
     result["score_by_step"] = {
         name: {k: np.percentile(s, q, axis=0).round(3).tolist() for k, q in PERCENTILES.items()}
         for name, s in zip(("in_prior", "out_of_prior"), scores, strict=True)
@@ -134,13 +134,15 @@ def main() -> None:
     args = parser.parse_args()
     results = run(args.campaigns, args.out)
     table = Table(title="OOD AUROC, in-prior vs rough GP (99% BCa); target >= 0.9")
-    for column in ("agent", *(f"t={t}" for t in STEPS), "oracle t=20"):
+    for column in ("agent", *(f"t={t}" for t in STEPS)):
         table.add_column(column)
     for name, result in results["agents"].items():
+        oracle = result["oracle_auroc"]
         cells = [
-            f"{a['estimate']:.3f} [{a['lo']:.3f}, {a['hi']:.3f}]" for a in result["auroc"].values()
+            f"{a['estimate']:.3f} [{a['lo']:.3f}, {a['hi']:.3f}]\noracle {oracle[t]:.3f}"
+            for t, a in result["auroc"].items()
         ]
-        table.add_row(name, *cells, f"{result['oracle_auroc']:.3f}")
+        table.add_row(name, *cells)
     Console().print(table)
     Console().print(f"wrote {args.out / 'ood.json'} and {args.out / 'ood.png'}")
 
