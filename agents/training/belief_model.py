@@ -176,36 +176,32 @@ class BeliefPlanning:
         return self.net.apply(params, state.belief.mean, self.features(state), method="policy")
 
     def _sample_actions(self, params, key, state: HyperState, num: int):
-        if self.uniform_share == 0.0:
-            return self._policy_actions(params, key, state, num)
-        policy_key, uniform_key, share_key = jax.random.split(key, 3)
-        policy = self._policy_actions(params, policy_key, state, num)
+        if self.family.action_kind != "box":
+            return jax.random.categorical(key, self._arm_log_probs(params, state), shape=(num,))
+        dist = self.policy(params, state)
         mask = state.features.mask
-        if self.family.action_kind == "box":
-            uniform = jax.random.uniform(uniform_key, policy.shape) * mask
-            chosen = jax.random.bernoulli(share_key, self.uniform_share, (num, 1))
-        else:
-            flat = masked_logits(jnp.zeros_like(mask), mask)
-            uniform = jax.random.categorical(uniform_key, flat, shape=(num,))
-            chosen = jax.random.bernoulli(share_key, self.uniform_share, (num,))
+        batch = Gaussian(*(jnp.broadcast_to(p, (num,) + p.shape) for p in dist))
+        if self.uniform_share == 0.0:
+            return box_sample(key, batch) * mask
+        policy_key, uniform_key, share_key = jax.random.split(key, 3)
+        policy = box_sample(policy_key, batch) * mask
+        uniform = jax.random.uniform(uniform_key, policy.shape) * mask
+        chosen = jax.random.bernoulli(share_key, self.uniform_share, (num, 1))
         return jnp.where(chosen, uniform, policy)
 
-    def _policy_actions(self, params, key, state: HyperState, num: int):
-        dist = self.policy(params, state)
-        mask = state.features.mask
-        if self.family.action_kind == "box":
-            batch = Gaussian(*(jnp.broadcast_to(p, (num,) + p.shape) for p in dist))
-            return box_sample(key, batch) * mask
-        return jax.random.categorical(key, masked_logits(dist, mask), shape=(num,))
-
     def _log_prior(self, params, state: HyperState, action):
-        dist = self.policy(params, state)
+        if self.family.action_kind != "box":
+            return self._arm_log_probs(params, state)[action]
+        log_policy = box_log_prob(self.policy(params, state), action, state.features.mask)
+        # The uniform density on the unit cube of the live dims is 1.
+        return uniform_mixture(log_policy, 0.0, self.uniform_share)
+
+    def _arm_log_probs(self, params, state: HyperState) -> jax.Array:
+        """Log-probabilities [A] of the arms: the policy's over the live ones, mixed with a
+        uniform draw among them by ``uniform_share``."""
         mask = state.features.mask
-        if self.family.action_kind == "box":
-            # The uniform density on the unit cube of the live dims is 1.
-            return uniform_mixture(box_log_prob(dist, action, mask), 0.0, self.uniform_share)
-        log_uniform = jnp.where(mask[action] > 0, -jnp.log(jnp.sum(mask)), -jnp.inf)
-        log_policy = jax.nn.log_softmax(masked_logits(dist, mask))[action]
+        log_policy = jax.nn.log_softmax(masked_logits(self.policy(params, state), mask))
+        log_uniform = jnp.where(mask > 0, -jnp.log(jnp.sum(mask)), -jnp.inf)
         return uniform_mixture(log_policy, log_uniform, self.uniform_share)
 
     def _value(self, params, state: HyperState):
