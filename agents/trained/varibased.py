@@ -445,9 +445,11 @@ class VariBAsEDAgent(_Trained):
     design_spaces = "1-4 continuous/integer parameters, or a pool of such candidates"
     ood_keys = ood.RING_KEYS  # the GP-evidence score of ``agents.belief.ood``
     # Chosen on validation tasks (seed 4242, 128 per cell, cumulative mode) among 0, 0.1,
-    # 0.25 and 0.5: 0.1 cut the mean cumulative regret of 1-D campaigns by 1.3 (a quarter of
-    # them had settled on a local optimum the policy head kept pointing at), and tied at D=2
-    # and D=4. It is also the share of uniform actions the training acted with.
+    # 0.25 and 0.5: there 0.1 cut the mean cumulative regret of 1-D campaigns by 1.3 and tied
+    # at D=2 and D=4. On a second validation seed (5151) and on the benchmark's held-out tasks
+    # it ties (1-D: +0.5 and +0.4; -0.2 and -1.1). On every seed fewer 1-D campaigns settle on
+    # a local optimum the policy head keeps pointing at. It is also the share of uniform
+    # actions the training acted with.
     uniform_share = 0.1
 
     def unsupported_reason(self, space: DesignSpace) -> str | None:
