@@ -50,7 +50,7 @@ from agents.planning.batch import absorb_live, padded_rows
 from agents.planning.model import Model
 from agents.planning.smc import SMCConfig, run_smc
 from agents.space import DesignSpace
-from agents.training.belief_model import BeliefPlanning, HyperState, uniform_mixture
+from agents.training.belief_model import BeliefPlanning, HyperState, categorical_mixture
 from agents.training.tasks import (
     BELIEF_FEATURES,
     Group,
@@ -114,10 +114,7 @@ def pool_model(planning: BeliefPlanning) -> Model:
         net_params, pool, free = params
         dist = planning.policy(net_params, state)
         scores = jax.vmap(box_log_prob, (None, 0, None))(dist, pool, state.features.mask)
-        log_policy = jax.nn.log_softmax(jnp.where(free, scores, -jnp.inf))
-        log_uniform = -jnp.log(jnp.sum(free))
-        mixed = uniform_mixture(log_policy, log_uniform, planning.uniform_share)
-        return jnp.where(free, mixed, -jnp.inf)
+        return categorical_mixture(scores, free, planning.uniform_share)
 
     def sample_actions(params, key, state, num):
         return jax.random.categorical(key, logits(params, state), shape=(num,))

@@ -23,7 +23,6 @@ from agents.networks.heads import (
     box_sample,
     gaussian_log_prob,
     gaussian_sample,
-    masked_logits,
 )
 from agents.networks.model import BeliefAgentNet, initial_carry
 from agents.networks.sequence import Carry
@@ -57,6 +56,14 @@ def uniform_mixture(log_policy: jax.Array, log_uniform: jax.Array, share: float)
     if share == 0.0:
         return log_policy
     return jnp.logaddexp(jnp.log1p(-share) + log_policy, jnp.log(share) + log_uniform)
+
+
+def categorical_mixture(scores: jax.Array, live: jax.Array, share: float) -> jax.Array:
+    """Log-probabilities of a choice among the ``live`` entries: the softmax of ``scores``
+    over them, mixed with a uniform draw among them by ``share``."""
+    log_policy = jax.nn.log_softmax(jnp.where(live, scores, -jnp.inf))
+    log_uniform = jnp.where(live, -jnp.log(jnp.sum(live)), -jnp.inf)
+    return uniform_mixture(log_policy, log_uniform, share)
 
 
 class BeliefPlanning:
@@ -197,12 +204,9 @@ class BeliefPlanning:
         return uniform_mixture(log_policy, 0.0, self.uniform_share)
 
     def _arm_log_probs(self, params, state: HyperState) -> jax.Array:
-        """Log-probabilities [A] of the arms: the policy's over the live ones, mixed with a
-        uniform draw among them by ``uniform_share``."""
-        mask = state.features.mask
-        log_policy = jax.nn.log_softmax(masked_logits(self.policy(params, state), mask))
-        log_uniform = jnp.where(mask > 0, -jnp.log(jnp.sum(mask)), -jnp.inf)
-        return uniform_mixture(log_policy, log_uniform, self.uniform_share)
+        """Log-probabilities [A] of the live arms (``uniform_share`` of them uniform)."""
+        live = state.features.mask > 0
+        return categorical_mixture(self.policy(params, state), live, self.uniform_share)
 
     def _value(self, params, state: HyperState):
         return self.net.apply(params, state.belief.mean, self.features(state), method="value")
