@@ -102,7 +102,9 @@ def train(
         None, help="start from this checkpoint's parameters (fine-tuning; VariBAsED)"
     ),
     learning_rate: float | None = typer.Option(None, help="replace the preset's (VariBAsED)"),
-    decay: bool = typer.Option(False, help="cosine-decay the learning rate to a tenth"),
+    decay: bool = typer.Option(
+        False, help="cosine-decay the learning rate (rl2-gridworld: and entropy bonus) to a tenth"
+    ),
     hosted_frame: bool = typer.Option(
         False, help="train in the hosted data frame of --init-from's card (varibased)"
     ),
@@ -116,8 +118,11 @@ def train(
     if agent in ("rl2", "rl2-gridworld"):
         from agents.training import gridworld, rl2
 
+        if decay and agent == "rl2":
+            raise typer.BadParameter("rl2 trains at a constant rate", param_hint="--decay")
         module = rl2 if agent == "rl2" else gridworld
-        module.main(["--updates", str(steps), "--seed", str(seed), "--minutes", str(minutes)])
+        args = ["--updates", str(steps), "--seed", str(seed), "--minutes", str(minutes)]
+        module.main(args + (["--decay"] if decay else []))
         return
     from agents.training.train import train as train_varibased
 

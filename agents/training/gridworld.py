@@ -71,6 +71,11 @@ class GridConfig:
     ppo: PPOConfig = field(
         default_factory=lambda: PPOConfig(discount=0.99, td_lambda=0.95, entropy_scale=1e-2)
     )
+    # Cosine decay of the learning rate and of the entropy bonus to ``final_fraction`` of
+    # them over this many PPO iterations (0: both constant): once the goal can be found, a
+    # sharper policy walks the shortest path in episodes 2-6 instead of sampling detours.
+    decay_updates: int = 0
+    final_fraction: float = 0.1
 
     def env(self) -> GridWorld:
         return GridWorld(self.size, self.time_limit, self.episodes)
@@ -244,11 +249,23 @@ class UpdateMetrics(NamedTuple):
     task_return: jax.Array  # mean undiscounted return per task
 
 
+def decay_factor(config: GridConfig) -> optax.Schedule:
+    """PPO iteration -> factor on the learning rate and the entropy bonus."""
+    if config.decay_updates <= 0:
+        return optax.constant_schedule(1.0)
+    return optax.cosine_decay_schedule(1.0, config.decay_updates, alpha=config.final_fraction)
+
+
 def optimizer(config: GridConfig) -> optax.GradientTransformation:
-    """AdamW with App. 2.B.1's global-norm clipping."""
+    """AdamW with App. 2.B.1's global-norm clipping; the optimiser counts ``epochs``
+    gradient steps per PPO iteration."""
+    factor = decay_factor(config)
     return optax.chain(
         optax.clip_by_global_norm(1.0),
-        optax.adamw(config.learning_rate, weight_decay=config.weight_decay),
+        optax.adamw(
+            lambda count: config.learning_rate * factor(count // config.epochs),
+            weight_decay=config.weight_decay,
+        ),
     )
 
 
@@ -257,7 +274,7 @@ def init_train_state(config: GridConfig, key: jax.Array) -> TrainState:
     return TrainState(params, optimizer(config).init(params), jnp.array(0, jnp.int32))
 
 
-def _task_loss(config: GridConfig, params, played: Played, advantages, targets):
+def _task_loss(config: GridConfig, ppo: PPOConfig, params, played: Played, advantages, targets):
     """PPO loss of one task (unbatched), every hidden state recomputed by ``params``."""
     net = BeliefAgentNet(config.network())
     states = jax.vmap(lambda s: state_vector(config, s))(played.inputs)
@@ -275,18 +292,18 @@ def _task_loss(config: GridConfig, params, played: Played, advantages, targets):
     log_probs = jax.nn.log_softmax(logits)
     log_prob = jnp.take_along_axis(log_probs, played.decision.action[:, None], axis=-1)[:, 0]
     entropy = -jnp.sum(jnp.exp(log_probs) * log_probs, axis=-1)
-    return ppo_losses(
-        log_prob, played.decision.log_prob, advantages, values, targets, entropy, config.ppo
-    )
+    return ppo_losses(log_prob, played.decision.log_prob, advantages, values, targets, entropy, ppo)
 
 
 def make_update(config: GridConfig):
     """One jit-compiled PPO iteration: fresh tasks, one rollout, ``epochs`` gradient steps."""
-    env, opt, ppo = config.env(), optimizer(config), config.ppo
+    env, opt, ppo, factor = config.env(), optimizer(config), config.ppo, decay_factor(config)
     terminal = jnp.arange(config.horizon) == config.horizon - 1
 
-    def batch_loss(params, played, advantages, targets):
-        losses = jax.vmap(lambda *a: _task_loss(config, params, *a))(played, advantages, targets)
+    def batch_loss(params, played, advantages, targets, ppo):
+        losses = jax.vmap(lambda *a: _task_loss(config, ppo, params, *a))(
+            played, advantages, targets
+        )
         losses = jax.tree.map(jnp.mean, losses)
         return losses.total, losses
 
@@ -301,10 +318,13 @@ def make_update(config: GridConfig):
             played.reward, values, terminal, jnp.zeros(()), ppo.discount, ppo.td_lambda
         )
         targets = advantages + values
+        scheduled = ppo._replace(entropy_scale=ppo.entropy_scale * factor(train.step))
 
         def epoch(carry, _):
             params, opt_state = carry
-            grads, losses = jax.grad(batch_loss, has_aux=True)(params, played, advantages, targets)
+            grads, losses = jax.grad(batch_loss, has_aux=True)(
+                params, played, advantages, targets, scheduled
+            )
             updates, opt_state = opt.update(grads, opt_state, params)
             return (optax.apply_updates(params, updates), opt_state), losses
 
@@ -539,11 +559,20 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--minutes", type=float, default=None)
     parser.add_argument("--batch", type=int, default=GridConfig.batch)
     parser.add_argument("--learning-rate", type=float, default=GridConfig.learning_rate)
+    parser.add_argument(
+        "--decay",
+        action="store_true",
+        help="cosine-decay the learning rate and entropy bonus to a tenth over --updates",
+    )
     parser.add_argument("--eval-every", type=int, default=25)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=CHECKPOINT)
     args = parser.parse_args(argv)
-    config = GridConfig(batch=args.batch, learning_rate=args.learning_rate)
+    config = GridConfig(
+        batch=args.batch,
+        learning_rate=args.learning_rate,
+        decay_updates=args.updates if args.decay else 0,
+    )
     argv = list(sys.argv[1:] if argv is None else argv)
     _, card = train_gridworld(
         config,

@@ -1,6 +1,8 @@
 """rl2-gridworld: the driver, the exact-belief explorer, a tiny PPO run, checkpoints and the
 shipped agent."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -79,6 +81,30 @@ def test_tiny_run_shapes_hold_and_the_value_loss_falls(tiny_run):
     assert values[-5:].mean() < values[:5].mean()
     returns = np.array([m.task_return for m in history])
     assert returns[-10:].mean() > returns[:10].mean()
+
+
+def test_decay_anneals_the_learning_rate_and_the_entropy_bonus():
+    """Decayed to 0 over one iteration: the first update moves the parameters and pays the
+    entropy bonus, the second does neither. Without decay both stay constant."""
+    assert grid.decay_factor(TINY)(10**6) == 1.0
+    config = dataclasses.replace(TINY, decay_updates=1, final_fraction=0.0)
+    update = grid.make_update(config)
+    first = grid.init_train_state(config, jax.random.key(0))
+    second, early = update(first, jax.random.key(1))
+    third, late = update(second, jax.random.key(2))
+    moved = lambda a, b: any(
+        not np.array_equal(x, y)
+        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True)
+    )
+    assert moved(first.params, second.params)
+    assert not moved(second.params, third.params)
+    ppo = config.ppo
+    without_bonus = lambda m: m.policy_loss + ppo.value_scale * m.value_loss
+    np.testing.assert_allclose(
+        early.loss, without_bonus(early) - ppo.entropy_scale * early.entropy, atol=1e-6
+    )
+    assert early.entropy > 0.1
+    np.testing.assert_allclose(late.loss, without_bonus(late), atol=1e-6)
 
 
 def test_checkpoint_round_trip(tiny_run, tmp_path):
