@@ -103,7 +103,9 @@ def train(
     ),
     learning_rate: float | None = typer.Option(None, help="replace the preset's (VariBAsED)"),
     decay: bool = typer.Option(
-        False, help="cosine-decay the learning rate (rl2-gridworld: and entropy bonus) to a tenth"
+        False,
+        help="cosine-decay the learning rate to a tenth (varibased: and its uniform"
+        " exploration to none; rl2-gridworld: and its entropy bonus)",
     ),
     hosted_frame: bool = typer.Option(
         False, help="train in the hosted data frame of --init-from's card (varibased)"

@@ -194,7 +194,8 @@ def train(
     ``init_from`` starts from a checkpoint's parameters (same network; fresh optimiser and
     streams) and its model card's history is carried into the new card, so a fine-tuned
     agent's card still gives its whole training time. ``learning_rate`` replaces the
-    preset's; ``decay`` cosine-decays it to a tenth over the ``steps`` of this run.
+    preset's; ``decay`` cosine-decays it to a tenth over the ``steps`` of this run, and
+    the preset's exploration to its ``final_explore_fraction``.
     ``hosted_frame`` (with an ``init_from`` whose card has an ``outcome_reference``) trains
     and evaluates in the data frame the hosted agent uses, and keeps that reference.
     ``memory`` replaces the preset's number of remembered observations the outcome decoder

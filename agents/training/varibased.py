@@ -113,6 +113,9 @@ class VariBAsEDConfig:
     # Behaviour: with this probability a uniform action of the task's frame replaces the
     # sample of qhat*, so the belief also sees outcomes of actions the policy has given up.
     explore: float = 0.0
+    # With ``decay_updates``, ``explore`` follows the same cosine down to this fraction of
+    # it (1: constant), so the late data comes from the policy the agent is evaluated with.
+    final_explore_fraction: float = 1.0
     # Training in the hosted data frame (``reframed``): outcomes after the frame's ones are
     # capped at this many reference spreads in the loss.
     frame_target_limit: float = 10.0
@@ -201,12 +204,21 @@ def standard_normal(latent_dim: int) -> Gaussian:
     return Gaussian(zeros, zeros)
 
 
-def learning_rate_schedule(config: VariBAsEDConfig) -> optax.ScalarOrSchedule:
+def cosine_schedule(config: VariBAsEDConfig, value: float, final_fraction: float) -> optax.Schedule:
+    """``value`` cosine-decayed to ``final_fraction`` of it over ``decay_updates`` optimiser
+    updates; constant when there is no decay."""
     if config.decay_updates <= 0:
-        return config.learning_rate
-    return optax.cosine_decay_schedule(
-        config.learning_rate, config.decay_updates, alpha=config.final_learning_fraction
-    )
+        return optax.constant_schedule(value)
+    return optax.cosine_decay_schedule(value, config.decay_updates, alpha=final_fraction)
+
+
+def learning_rate_schedule(config: VariBAsEDConfig) -> optax.Schedule:
+    return cosine_schedule(config, config.learning_rate, config.final_learning_fraction)
+
+
+def explore_schedule(config: VariBAsEDConfig) -> optax.Schedule:
+    """The exploration probability after a given number of optimiser updates."""
+    return cosine_schedule(config, config.explore, config.final_explore_fraction)
 
 
 def parallel_envs(config: VariBAsEDConfig, family: TaskFamily) -> int:
@@ -325,10 +337,10 @@ class VariBAsED:
         arms = jax.random.categorical(key, masked_logits(jnp.zeros_like(mask), mask))
         return jax.nn.one_hot(arms, self.family.action_dim)
 
-    def _explore(self, key, action_vec, mask):
+    def _explore(self, key, action_vec, mask, explore):
         """Replace each stream's action [N, A] by a uniform one with probability ``explore``."""
         coin_key, action_key = jax.random.split(key)
-        replace = jax.random.bernoulli(coin_key, self.config.explore, (action_vec.shape[0], 1))
+        replace = jax.random.bernoulli(coin_key, explore, (action_vec.shape[0], 1))
         return jnp.where(replace, self._uniform(action_key, mask), action_vec)
 
     def _env_step(self, key, streams: Streams, action_vec):
@@ -405,8 +417,9 @@ class VariBAsED:
         last_input = pick(self._reset_input(fresh_hyper), continued, task_end)
         return Streams(new_tasks, new_env_states, next_hyper, last_input), absorbed, task_end
 
-    def rollout(self, params, key, streams: Streams):
-        """``unroll`` steps of all streams: (streams, transitions [N, U], bootstrap [N])."""
+    def rollout(self, params, key, streams: Streams, explore):
+        """``unroll`` steps of all streams, a uniform action replacing the planner's with
+        probability ``explore``: (streams, transitions [N, U], bootstrap [N])."""
 
         def one_step(streams, step_key):
             act_key, explore_key, env_key, fresh_key = jax.random.split(step_key, 4)
@@ -419,7 +432,9 @@ class VariBAsED:
                 search=self.config.acting == "planner",
             )
             action_vec, atoms, probs, value = decision
-            action_vec = self._explore(explore_key, action_vec, streams.hyper.features.mask)
+            action_vec = self._explore(
+                explore_key, action_vec, streams.hyper.features.mask, explore
+            )
             query_action, query_outcome = self._queries(jax.random.fold_in(step_key, 1), streams)
             outcome, env_states = self._env_step(env_key, streams, action_vec)
             reward = jax.vmap(reward_for)(streams.hyper.features, outcome)
@@ -633,7 +648,9 @@ class VariBAsED:
     # --- one outer iteration (jit) ------------------------------------------------------
     def _iterate(self, state: TrainState) -> tuple[TrainState, Metrics]:
         key, rollout_key, update_key = jax.random.split(state.key, 3)
-        streams, segment = self.rollout(state.params, rollout_key, state.streams)
+        updates_so_far = state.iteration * self.config.updates_per_iteration
+        explore = explore_schedule(self.config)(updates_so_far)
+        streams, segment = self.rollout(state.params, rollout_key, state.streams, explore)
         buffer = replay.write(state.buffer, segment)
         ready = buffer.filled >= self.config.window
 

@@ -103,9 +103,9 @@ def test_exploration_replaces_actions_by_uniform_active_arms():
     chosen = jax.nn.one_hot(jnp.zeros(n, jnp.int32), family.action_dim)  # always arm 0
     mask = jnp.arange(family.action_dim) < jnp.where(jnp.arange(n) < n // 2, 2, 4)[:, None]
     mask = mask.astype(jnp.float32)
+    alg = VariBAsED(net, family, TINY)
     for explore in (0.0, 0.5, 1.0):
-        alg = VariBAsED(net, family, dataclasses.replace(TINY, explore=explore))
-        arms = np.asarray(alg._explore(jax.random.key(3), chosen, mask).argmax(-1))
+        arms = np.asarray(alg._explore(jax.random.key(3), chosen, mask, explore).argmax(-1))
         two, four = arms[: n // 2], arms[n // 2 :]
         assert two.max() <= 1 and four.max() <= 3  # only the task's own arms
         # arm 0 is kept with probability 1 - explore and drawn with probability explore / k
@@ -270,15 +270,21 @@ def test_warm_start_takes_the_checkpoint_and_adds_up_training_time(bandit_run, t
         _warm_started(alg, state, checkpoint, seed=3)
 
 
-def test_learning_rate_decays_to_its_final_fraction():
-    from agents.training.varibased import learning_rate_schedule
+def test_learning_rate_and_exploration_decay_to_their_final_fractions():
+    from agents.training.varibased import explore_schedule, learning_rate_schedule
 
-    assert learning_rate_schedule(TINY) == TINY.learning_rate  # constant by default
-    decayed = dataclasses.replace(TINY, decay_updates=100, final_learning_fraction=0.1)
-    schedule = learning_rate_schedule(decayed)
-    np.testing.assert_allclose(schedule(0), TINY.learning_rate, rtol=1e-6)
-    np.testing.assert_allclose(schedule(100), 0.1 * TINY.learning_rate, rtol=1e-6)
-    assert schedule(50) < schedule(10)
+    steady = dataclasses.replace(TINY, explore=0.1, final_explore_fraction=0.0)
+    for schedule, value in ((learning_rate_schedule, TINY.learning_rate), (explore_schedule, 0.1)):
+        assert float(schedule(steady)(10**6)) == pytest.approx(value)  # constant by default
+    decayed = dataclasses.replace(
+        steady, decay_updates=100, final_learning_fraction=0.1, final_explore_fraction=0.0
+    )
+    learning_rate, explore = learning_rate_schedule(decayed), explore_schedule(decayed)
+    np.testing.assert_allclose(learning_rate(0), TINY.learning_rate, rtol=1e-6)
+    np.testing.assert_allclose(learning_rate(100), 0.1 * TINY.learning_rate, rtol=1e-6)
+    assert learning_rate(50) < learning_rate(10)
+    np.testing.assert_allclose(explore(0), 0.1, rtol=1e-6)
+    assert float(explore(100)) == 0.0 and 0.0 < explore(50) < explore(10)
 
 
 def test_decision_adds_up_atoms_that_repeat_an_arm():
