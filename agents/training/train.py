@@ -97,6 +97,8 @@ def preset(agent: str, particles: int, depth: int) -> tuple[TaskFamily, VariBAsE
         # outcome decoder attends over the task's 20 observations (``NetworkConfig.memory``):
         # trained from scratch for 45 minutes it reached a held-out regret of 22.1, where the
         # latent-only decoder reached 25.9 in 54 minutes (24 from scratch, 30 fine-tuning).
+        # With ``--decay`` the uniform designs anneal to none with the learning rate: a 7-minute
+        # cooldown of that kind took the held-out regret from 22.14 to 21.63.
         config = VariBAsEDConfig(
             envs_per_group=8,
             unroll=20,
@@ -111,6 +113,7 @@ def preset(agent: str, particles: int, depth: int) -> tuple[TaskFamily, VariBAsE
             value_coef=0.05,
             kl_coef=1e-3,
             explore=0.1,
+            final_explore_fraction=0.0,
             query_points=8,
         )
         return continuous_family(), config, CPU_NETWORK | {"mix_widths": (64,), "memory": 20}
