@@ -48,6 +48,7 @@ from agents.networks.model import (
     params_to_bytes,
 )
 from agents.training.ppo import PPOConfig, generalized_advantages, ppo_losses
+from agents.training.schedules import cosine_decay
 from simulators.gridworld import MOVES, NUM_ACTIONS, GridTask, GridWorld
 
 CHECKPOINT = Path(__file__).resolve().parent.parent / "checkpoints" / "rl2-gridworld.msgpack"
@@ -251,9 +252,7 @@ class UpdateMetrics(NamedTuple):
 
 def decay_factor(config: GridConfig) -> optax.Schedule:
     """PPO iteration -> factor on the learning rate and the entropy bonus."""
-    if config.decay_updates <= 0:
-        return optax.constant_schedule(1.0)
-    return optax.cosine_decay_schedule(1.0, config.decay_updates, alpha=config.final_fraction)
+    return cosine_decay(1.0, config.decay_updates, config.final_fraction)
 
 
 def optimizer(config: GridConfig) -> optax.GradientTransformation:

@@ -68,6 +68,7 @@ from agents.planning.smc import SMCConfig
 from agents.training import buffer as replay
 from agents.training.acting import act, data_frame
 from agents.training.belief_model import BeliefPlanning, HyperState
+from agents.training.schedules import cosine_decay
 from agents.training.tasks import (
     TaskFamily,
     advance,
@@ -204,21 +205,13 @@ def standard_normal(latent_dim: int) -> Gaussian:
     return Gaussian(zeros, zeros)
 
 
-def cosine_schedule(config: VariBAsEDConfig, value: float, final_fraction: float) -> optax.Schedule:
-    """``value`` cosine-decayed to ``final_fraction`` of it over ``decay_updates`` optimiser
-    updates; constant when there is no decay."""
-    if config.decay_updates <= 0:
-        return optax.constant_schedule(value)
-    return optax.cosine_decay_schedule(value, config.decay_updates, alpha=final_fraction)
-
-
 def learning_rate_schedule(config: VariBAsEDConfig) -> optax.Schedule:
-    return cosine_schedule(config, config.learning_rate, config.final_learning_fraction)
+    return cosine_decay(config.learning_rate, config.decay_updates, config.final_learning_fraction)
 
 
 def explore_schedule(config: VariBAsEDConfig) -> optax.Schedule:
     """The exploration probability after a given number of optimiser updates."""
-    return cosine_schedule(config, config.explore, config.final_explore_fraction)
+    return cosine_decay(config.explore, config.decay_updates, config.final_explore_fraction)
 
 
 def parallel_envs(config: VariBAsEDConfig, family: TaskFamily) -> int:
