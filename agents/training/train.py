@@ -44,7 +44,7 @@ from agents.training.acting import (
     windowed_mean,
 )
 from agents.training.belief_model import BeliefPlanning
-from agents.training.tasks import TaskFamily, bandit_family, continuous_family
+from agents.training.tasks import Group, TaskFamily, bandit_family, continuous_family
 from agents.training.varibased import TrainState, VariBAsED, VariBAsEDConfig, parallel_envs
 
 CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
@@ -120,9 +120,24 @@ def preset(agent: str, particles: int, depth: int) -> tuple[TaskFamily, VariBAsE
     raise ValueError(f"no training preset for agent {agent!r}; known: varibased, varibased-bandit")
 
 
-def evaluate(alg: VariBAsED, params, tasks: int, seed: int = HELD_OUT_SEED) -> dict:
-    """Held-out regret per group and reward mode: mean final simple and cumulative regret,
-    in the raw units of the prior, acting as the hosted agent does (greedy root atom)."""
+class CellRegret(NamedTuple):
+    """Per-task held-out regret of one group and reward mode, in the raw units of the prior."""
+
+    group: Group
+    mode: str
+    final_simple_regret: np.ndarray  # [tasks]
+    cumulative_regret: np.ndarray  # [tasks]
+
+    @property
+    def name(self) -> str:
+        return f"{self.group.prior}-{self.group.size}-{self.mode}"
+
+
+def held_out_cells(
+    alg: VariBAsED, params, tasks: int, seed: int = HELD_OUT_SEED
+) -> list[CellRegret]:
+    """Every group and reward mode run on the same ``tasks`` task keys of ``seed``, acting as
+    the hosted agent does (greedy root atom)."""
     modes = alg.family.reward_modes
     task_keys = jax.random.split(jax.random.key(seed), tasks)
     regret = held_out_regret(
@@ -134,15 +149,23 @@ def evaluate(alg: VariBAsED, params, tasks: int, seed: int = HELD_OUT_SEED) -> d
         modes=modes,
         frame_reference=alg.frame_reference,
     )
-    simple = np.asarray(regret.simple[:, -1]).reshape(-1, tasks).mean(axis=1)
-    cumulative = np.asarray(regret.cumulative[:, -1]).reshape(-1, tasks).mean(axis=1)
+    simple = np.asarray(regret.simple[:, -1]).reshape(-1, tasks)
+    cumulative = np.asarray(regret.cumulative[:, -1]).reshape(-1, tasks)
     cells = campaign_cells(alg.family, modes)
-    return {
-        f"{group.prior}-{group.size}-{mode}": {
-            "simple_regret": round(float(s), 5),
-            "cumulative_regret": round(float(c), 5),
-        }
+    return [
+        CellRegret(group, mode, s, c)
         for (group, mode), s, c in zip(cells, simple, cumulative, strict=True)
+    ]
+
+
+def evaluate(alg: VariBAsED, params, tasks: int, seed: int = HELD_OUT_SEED) -> dict:
+    """Held-out regret per group and reward mode: mean final simple and cumulative regret."""
+    return {
+        cell.name: {
+            "simple_regret": round(float(cell.final_simple_regret.mean()), 5),
+            "cumulative_regret": round(float(cell.cumulative_regret.mean()), 5),
+        }
+        for cell in held_out_cells(alg, params, tasks, seed)
     }
 
 
