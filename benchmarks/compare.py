@@ -36,8 +36,9 @@ def _row_key(row: dict[str, Any]) -> tuple:
 
 
 def _cell(entry: dict[str, Any]) -> str:
-    size = f"k={entry['arms']}" if entry["arms"] is not None else f"D={entry['dims']}"
-    return f"{entry['prior']} {size} T={entry['steps']}"
+    sizes = [f"{name}={entry[field]}" for name, field in (("k", "arms"), ("D", "dims"))
+             if entry[field] is not None]  # fmt: skip
+    return " ".join([entry["prior"], *sizes, f"T={entry['steps']}"])
 
 
 def compare(before: dict[str, Any], after: dict[str, Any], agents: tuple[str, ...] = ()) -> list:
@@ -55,17 +56,27 @@ def compare(before: dict[str, Any], after: dict[str, Any], agents: tuple[str, ..
                 f"{key}: seed/tasks {old['seed']}/{old['tasks']} against "
                 f"{row['seed']}/{row['tasks']}, so the tasks are not the same"
             )
-        entry: dict[str, Any] = dict(zip(KEY_FIELDS, key, strict=True))
-        for measure in MEASURES:
-            new, base = (np.asarray(r["per_task"][measure], float) for r in (row, old))
-            entry[measure] = {"before": float(base.mean()), "after": float(new.mean())}
-            entry[measure]["difference"] = mean_summary(new - base)
-        difference = entry["cumulative_regret"]["difference"]
-        entry["verdict"] = (
-            "better" if difference["hi"] < 0 else "worse" if difference["lo"] > 0 else "tie"
-        )
-        entries.append(entry)
+        cell = dict(zip(KEY_FIELDS, key, strict=True))
+        entries.append(paired_entry(cell, old["per_task"], row["per_task"]))
     return entries
+
+
+def paired_entry(cell: dict[str, Any], before: dict, after: dict) -> dict[str, Any]:
+    """``cell`` with, per measure, both means, the paired mean difference (after - before) and
+    the verdict of its cumulative-regret interval; ``before``/``after`` map each of
+    ``MEASURES`` to the per-task values of the same tasks."""
+    entry = dict(cell)
+    for measure in MEASURES:
+        new, base = (np.asarray(values[measure], float) for values in (after, before))
+        entry[measure] = {"before": float(base.mean()), "after": float(new.mean())}
+        entry[measure]["difference"] = mean_summary(new - base)
+    entry["verdict"] = verdict(entry["cumulative_regret"]["difference"])
+    return entry
+
+
+def verdict(difference: dict[str, float]) -> str:
+    """``better`` (interval below 0), ``worse`` (above 0) or ``tie``."""
+    return "better" if difference["hi"] < 0 else "worse" if difference["lo"] > 0 else "tie"
 
 
 def comparison_table(entries: list) -> Table:
