@@ -126,6 +126,9 @@ class VariBAsEDConfig:
     # acts. The shipped varibased was fine-tuned with 8: held-out regret 26.0 on average at
     # iterations 2000-3250, against 27.1 for the same fine-tune without them (one seed each).
     query_points: int = 0
+    # Raised to 2 or 4 in the shipped varibased's cooldown, the held-out regret tied 1's
+    # (``benchmarks.checkpoints``, 128 tasks per cell, mean over cells -0.07 and -0.10, 99%
+    # intervals about +-0.37).
     query_coef: float = 1.0
 
     @property
