@@ -6,13 +6,13 @@ import jax
 import numpy as np
 import pytest
 
-from agents.networks.model import NetworkConfig, init_params, params_to_bytes
+from agents.networks.model import NetworkConfig, init_params
 from agents.training.tasks import bandit_family
 from agents.training.train import evaluate, held_out_cells, preset
 from agents.training.varibased import VariBAsED, VariBAsEDConfig
 from benchmarks import checkpoints
+from tests.benchmarks.tiny_checkpoints import TINY_NET, write_checkpoint
 
-TINY_NET = dict(features=8, state_size=4, num_layers=1, embed_widths=(16,), head_widths=(16,))
 TASKS = 6
 
 
@@ -49,13 +49,6 @@ def test_a_checkpoint_against_itself_ties_and_another_is_judged_task_by_task(tin
     assert overall["difference"]["mean"] != 0
 
 
-def _write(path, net, params, agent="varibased-bandit"):
-    path.write_bytes(params_to_bytes(net, params))
-    card = {"agent": agent, "planner_default": {"particles": 4, "depth": 1},
-            "prior": {"horizon": 50}}  # fmt: skip
-    path.with_suffix(".json").write_text(json.dumps(card))
-
-
 def test_the_cli_compares_checkpoints_of_one_agent_and_writes_json(tmp_path):
     family, _, _ = preset("varibased-bandit", 4, 1)  # k = 2..5 arms, horizon 50, cumulative
     net = NetworkConfig(family.action_kind, family.action_dim, family.state_dim, **TINY_NET)
@@ -63,9 +56,9 @@ def test_the_cli_compares_checkpoints_of_one_agent_and_writes_json(tmp_path):
     before, after, stranger = (tmp_path / name / "agent.msgpack" for name in "abc")
     for path in (before, after, stranger):
         path.parent.mkdir()
-    _write(before, net, first)
-    _write(after, net, second)
-    _write(stranger, net, second, agent="varibased")
+    write_checkpoint(before, net, first)
+    write_checkpoint(after, net, second)
+    write_checkpoint(stranger, net, second, agent="varibased")
     with pytest.raises(SystemExit, match="of varibased-bandit and varibased"):
         checkpoints.main([str(before), str(stranger)])
     (tmp_path / "d").mkdir()
