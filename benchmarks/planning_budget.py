@@ -6,9 +6,9 @@ head). This plays the same held-out campaigns of every cell (group and reward mo
 budget, acting as ``benchmarks.checkpoints`` does (the training preset, the training's
 held-out seed unless ``--seed`` is given), and pairs each budget with the card's default
 budget task by task: the mean over cells of cumulative and final simple regret, the paired
-difference with a 99% BCa interval and a better / worse / tie verdict, and the seconds each
-budget took relative to the default's (a ratio: the same process, one budget after another;
-each budget's one compilation included, so small ``--tasks`` understate the differences).
+difference with a 99% BCa interval and a better / worse / tie verdict. The cost of a budget
+is the planner's time for one decision of ``ROOTS`` campaigns at once (compiled, median of
+``REPEATS`` calls), also as a ratio to the default's, the figure this noisy machine can give.
 
     python -m benchmarks.planning_budget [agents/checkpoints/varibased.msgpack] \\
         [--budgets 8x1,8x2,8x4,32x2,32x4] [--tasks 128] [--json F] [--plot F]
@@ -22,16 +22,23 @@ import time
 from pathlib import Path
 from typing import Any, NamedTuple
 
+import jax
+import jax.numpy as jnp
+import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from agents.training.train import HELD_OUT_SEED, CellRegret
+from agents.networks.model import params_from_bytes
+from agents.training.acting import act
+from agents.training.train import HELD_OUT_SEED, CellRegret, preset
+from agents.training.varibased import VariBAsED
 from benchmarks.checkpoints import DEFAULT_TASKS, card_of, compare_cells, held_out
 from benchmarks.compare import MEASURES
 from benchmarks.plots import plt, save_figure
 
 DEFAULT_CHECKPOINT = Path("agents/checkpoints/varibased.msgpack")
 DEFAULT_BUDGETS = "8x1,8x2,8x4,32x2,32x4"
+ROOTS, REPEATS = 128, 7
 
 
 class Budget(NamedTuple):
@@ -57,6 +64,29 @@ def parse_budgets(text: str) -> list[Budget]:
     return budgets
 
 
+def decision_seconds(checkpoint: Path, agent: str, budget: Budget) -> float:
+    """Median seconds of one compiled planner decision for ``ROOTS`` fresh campaigns of the
+    preset's first group (the planner's shapes are the same in every group)."""
+    net_config, params = params_from_bytes(Path(checkpoint).read_bytes())
+    family, config, _ = preset(agent, *budget)
+    alg = VariBAsED(net_config, family, config)
+    group = family.groups[0]
+    hyper = jax.vmap(lambda best: alg.planning.initial(params, group, best))(jnp.zeros(ROOTS))
+
+    @jax.jit
+    def decide(params, key, hyper):
+        return act(alg.planning, alg.config.smc(), params, key, hyper, greedy=True).action
+
+    keys = jax.random.split(jax.random.key(0), REPEATS + 1)
+    decide(params, keys[0], hyper).block_until_ready()  # compile
+    seconds = []
+    for key in keys[1:]:
+        start = time.perf_counter()
+        decide(params, key, hyper).block_until_ready()
+        seconds.append(time.perf_counter() - start)
+    return float(np.median(seconds))
+
+
 def sweep(
     checkpoint: Path,
     agent: str,
@@ -68,13 +98,12 @@ def sweep(
     console: Console,
 ) -> dict[str, Any]:
     """Every budget's regrets paired against ``default``'s (``compare_cells`` entries) and
-    its seconds relative to the default's."""
+    its decision time, also relative to the default's."""
 
     def played(budget: Budget) -> tuple[list[CellRegret], float]:
         with console.status(f"{tasks} held-out campaigns per cell at {budget.name}"):
-            start = time.perf_counter()
             cells = held_out(checkpoint, agent, *budget, tasks, seed)
-            return cells, time.perf_counter() - start
+            return cells, decision_seconds(checkpoint, agent, budget)
 
     runs = {default: played(default)}
     for budget in budgets:
@@ -90,10 +119,11 @@ def sweep(
                 "budget": budget.name,
                 "particles": budget.particles,
                 "depth": budget.depth,
-                "seconds": seconds,
+                "decision_seconds": seconds,
                 "relative_cost": seconds / base_seconds,
+                "roots": ROOTS,
             }
-            | report  # fmt: skip
+            | report
         )
     return {"default": default.name, "tasks": tasks, "seed": seed, "budgets": rows}
 
@@ -103,8 +133,8 @@ def budget_table(report: dict[str, Any]) -> Table:
         title=f"planner budgets against the default {report['default']}, mean over cells, "
         f"{report['tasks']} tasks per cell (99% BCa; negative is better)"
     )
-    for column in ("budget", "cost", "cum. regret", "difference", "final simple regret",
-                   "difference", "verdict"):  # fmt: skip
+    for column in ("budget", f"ms / {ROOTS}", "cost", "cum. regret", "difference",
+                   "final simple regret", "difference", "verdict"):  # fmt: skip
         table.add_column(column)
     for row in report["budgets"]:
         overall = row["mean_over_cells"]
@@ -113,7 +143,8 @@ def budget_table(report: dict[str, Any]) -> Table:
             d = overall[measure]["difference"]
             cells += [f"{overall[measure]['after']:.4g}",
                       f"{d['mean']:+.3g} [{d['lo']:+.3g}, {d['hi']:+.3g}]"]  # fmt: skip
-        table.add_row(row["budget"], f"{row['relative_cost']:.2f}x", *cells, overall["verdict"])
+        cost = [f"{1e3 * row['decision_seconds']:.1f}", f"{row['relative_cost']:.2f}x"]
+        table.add_row(row["budget"], *cost, *cells, overall["verdict"])
     return table
 
 
@@ -132,7 +163,7 @@ def plot_budgets(report: dict[str, Any], path: Path) -> Path:
     regret.set_ylabel(f"cum. regret - {report['default']}'s (99% BCa)")
     cost.bar(names, [row["relative_cost"] for row in rows])
     cost.set_xlabel("particles x depth")
-    cost.set_ylabel(f"compute / {report['default']}'s")
+    cost.set_ylabel(f"decision time / {report['default']}'s")
     figure.suptitle(f"planning budget, mean over cells, {report['tasks']} held-out tasks per cell")
     return save_figure(figure, path)
 

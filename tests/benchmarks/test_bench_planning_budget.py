@@ -38,7 +38,7 @@ def test_every_budget_is_paired_against_the_default_and_drawn(tmp_path, capsys):
     assert default["mean_over_cells"]["cumulative_regret"]["difference"]["mean"] == 0
     for row in rows:
         assert [cell["arms"] for cell in row["cells"]] == [2, 3, 4, 5]
-        assert row["seconds"] > 0
+        assert row["decision_seconds"] > 0 and row["roots"] == planning_budget.ROOTS
         before = row["mean_over_cells"]["cumulative_regret"]["before"]
         assert before == default["mean_over_cells"]["cumulative_regret"]["after"]
     assert plot.stat().st_size > 0
