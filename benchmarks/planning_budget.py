@@ -105,14 +105,10 @@ def sweep(
             cells = held_out(checkpoint, agent, *budget, tasks, seed)
             return cells, decision_seconds(checkpoint, agent, budget)
 
-    runs = {default: played(default)}
-    for budget in budgets:
-        if budget not in runs:
-            runs[budget] = played(budget)
+    runs = {budget: played(budget) for budget in dict.fromkeys([default, *budgets])}
     base, base_seconds = runs[default]
     rows = []
-    for budget in [default, *(b for b in budgets if b != default)]:
-        cells, seconds = runs[budget]
+    for budget, (cells, seconds) in runs.items():  # the default first, each budget once
         report = compare_cells(agent, steps, base, cells)
         rows.append(
             {

@@ -26,7 +26,7 @@ def test_every_budget_is_paired_against_the_default_and_drawn(tmp_path, capsys):
     checkpoint = tmp_path / "agent.msgpack"
     write_checkpoint(checkpoint, net, init_params(net, jax.random.key(0)))  # default 4x1
     out, plot = tmp_path / "budgets.json", tmp_path / "budgets.png"
-    argv = [str(checkpoint), "--budgets", "2x1,4x1", "--tasks", "2"]
+    argv = [str(checkpoint), "--budgets", "2x1,4x1,2x1", "--tasks", "2"]
     planning_budget.main([*argv, "--json", str(out), "--plot", str(plot)])
     report = json.loads(out.read_text())
     assert (report["agent"], report["default"], report["tasks"]) == ("varibased-bandit", "4x1", 2)
