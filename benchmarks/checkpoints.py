@@ -39,13 +39,19 @@ def card_of(checkpoint: Path) -> dict[str, Any]:
     return json.loads(card.read_text())
 
 
+def trained(checkpoint: Path, agent: str, particles: int, depth: int) -> tuple[VariBAsED, Any]:
+    """The checkpoint's network in ``agent``'s training preset at this planner budget, and
+    its parameters."""
+    net_config, params = params_from_bytes(Path(checkpoint).read_bytes())
+    family, config, _ = preset(agent, particles, depth)
+    return VariBAsED(net_config, family, config), params
+
+
 def held_out(
     checkpoint: Path, agent: str, particles: int, depth: int, tasks: int, seed: int
 ) -> list[CellRegret]:
     """The checkpoint's per-task regrets in every cell of ``agent``'s training preset."""
-    net_config, params = params_from_bytes(Path(checkpoint).read_bytes())
-    family, config, _ = preset(agent, particles, depth)
-    return held_out_cells(VariBAsED(net_config, family, config), params, tasks, seed)
+    return held_out_cells(*trained(checkpoint, agent, particles, depth), tasks, seed)
 
 
 def _per_task(cells: list[CellRegret]) -> dict[str, np.ndarray]:

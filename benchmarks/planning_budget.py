@@ -28,11 +28,9 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from agents.networks.model import params_from_bytes
 from agents.training.acting import act
-from agents.training.train import HELD_OUT_SEED, CellRegret, preset
-from agents.training.varibased import VariBAsED
-from benchmarks.checkpoints import DEFAULT_TASKS, card_of, compare_cells, held_out
+from agents.training.train import HELD_OUT_SEED, CellRegret
+from benchmarks.checkpoints import DEFAULT_TASKS, card_of, compare_cells, held_out, trained
 from benchmarks.compare import MEASURES
 from benchmarks.plots import plt, save_figure
 
@@ -67,10 +65,8 @@ def parse_budgets(text: str) -> list[Budget]:
 def decision_seconds(checkpoint: Path, agent: str, budget: Budget) -> float:
     """Median seconds of one compiled planner decision for ``ROOTS`` fresh campaigns of the
     preset's first group (the planner's shapes are the same in every group)."""
-    net_config, params = params_from_bytes(Path(checkpoint).read_bytes())
-    family, config, _ = preset(agent, *budget)
-    alg = VariBAsED(net_config, family, config)
-    group = family.groups[0]
+    alg, params = trained(checkpoint, agent, *budget)
+    group = alg.family.groups[0]
     hyper = jax.vmap(lambda best: alg.planning.initial(params, group, best))(jnp.zeros(ROOTS))
 
     @jax.jit
