@@ -340,9 +340,10 @@ def train(
         "prior": family.to_json(),
         "network": net_config.to_json(),
         "hyperparameters": dataclasses.asdict(config),
-        # The hosted agent's budget when a request names none: the one it acted with here.
-        # Paired validation found the continuous agent no better at 64 x 4 than at its 8 x 2;
-        # the bandit's card keeps the 64 x 4 that cards were written with before.
+        # The hosted agent's budget when a request names none: the one it acted with here,
+        # until `benchmarks.planning_budget` on non-benchmark seeds finds a better one (the
+        # shipped varibased card records that choice in `planner_default_chosen_by`; the
+        # bandit's card keeps the 64 x 4 that cards were written with before).
         "planner_default": {"particles": particles, "depth": depth},
         "wall_time_s": round(wall, 1),
         "total_wall_time_s": round(earlier_wall + wall, 1),
