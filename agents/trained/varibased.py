@@ -446,7 +446,10 @@ class VariBAsEDAgent(_Trained):
     # at D=2 and D=4. On a second validation seed (5151) and on the benchmark's held-out tasks
     # it ties (1-D: +0.5 and +0.4; -0.2 and -1.1). On every seed fewer 1-D campaigns settle on
     # a local optimum the policy head keeps pointing at. It is also the share of uniform
-    # actions the training acted with.
+    # actions the training acted with. Rechecked at the 32 x 1 default (seeds 1000003 and
+    # 4242, all 16 cells): 0 lowered the mean cumulative regret by 0.90 and 0.56 but raised
+    # the final simple regret by 0.019 and 0.034, most in the 1-D cells; 0.25
+    # and 0.4 raised the cumulative regret by 0.49-0.88. 0.1 stays.
     uniform_share = 0.1
 
     def unsupported_reason(self, space: DesignSpace) -> str | None:
