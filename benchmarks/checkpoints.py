@@ -25,6 +25,7 @@ import numpy as np
 from rich.console import Console
 
 from agents.networks.model import params_from_bytes
+from agents.training.belief_model import BeliefPlanning
 from agents.training.train import HELD_OUT_SEED, CellRegret, held_out_cells, preset
 from agents.training.varibased import VariBAsED
 from benchmarks.compare import MEASURES, comparison_table, paired_entry
@@ -39,19 +40,31 @@ def card_of(checkpoint: Path) -> dict[str, Any]:
     return json.loads(card.read_text())
 
 
-def trained(checkpoint: Path, agent: str, particles: int, depth: int) -> tuple[VariBAsED, Any]:
+def trained(
+    checkpoint: Path, agent: str, particles: int, depth: int, uniform_share: float = 0.0
+) -> tuple[VariBAsED, Any]:
     """The checkpoint's network in ``agent``'s training preset at this planner budget, and
-    its parameters."""
+    its parameters; ``uniform_share`` of the planner's prior atoms uniform (the training
+    plans with none, the hosted agents with their own ``uniform_share``)."""
     net_config, params = params_from_bytes(Path(checkpoint).read_bytes())
     family, config, _ = preset(agent, particles, depth)
-    return VariBAsED(net_config, family, config), params
+    alg = VariBAsED(net_config, family, config)
+    alg.planning = BeliefPlanning(alg.net, family, uniform_share)
+    return alg, params
 
 
 def held_out(
-    checkpoint: Path, agent: str, particles: int, depth: int, tasks: int, seed: int
+    checkpoint: Path,
+    agent: str,
+    particles: int,
+    depth: int,
+    tasks: int,
+    seed: int,
+    uniform_share: float = 0.0,
 ) -> list[CellRegret]:
     """The checkpoint's per-task regrets in every cell of ``agent``'s training preset."""
-    return held_out_cells(*trained(checkpoint, agent, particles, depth), tasks, seed)
+    alg, params = trained(checkpoint, agent, particles, depth, uniform_share)
+    return held_out_cells(alg, params, tasks, seed)
 
 
 def _per_task(cells: list[CellRegret]) -> dict[str, np.ndarray]:

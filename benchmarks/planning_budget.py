@@ -4,14 +4,16 @@ A trained agent plans its next experiment with belief-SMC: ``particles`` imagine
 ``depth`` experiments ahead (depth 1 looks one experiment ahead and then trusts the value
 head). This plays the same held-out campaigns of every cell (group and reward mode) at each
 budget, acting as ``benchmarks.checkpoints`` does (the training preset, the training's
-held-out seed unless ``--seed`` is given), and pairs each budget with the card's default
-budget task by task: the mean over cells of cumulative and final simple regret, the paired
+held-out seed unless ``--seed`` is given) but with the hosted agent's share of uniform
+prior atoms (``--uniform-share``), and pairs each budget with the card's default budget
+task by task: the mean over cells of cumulative and final simple regret, the paired
 difference with a 99% BCa interval and a better / worse / tie verdict. The cost of a budget
 is the planner's time for one decision of ``ROOTS`` campaigns at once (compiled, median of
 ``REPEATS`` calls), also as a ratio to the default's, the figure this noisy machine can give.
 
     python -m benchmarks.planning_budget [agents/checkpoints/varibased.msgpack] \\
-        [--budgets 8x1,8x2,8x4,32x2,32x4] [--tasks 128] [--json F] [--plot F]
+        [--budgets 8x1,8x2,8x4,16x1,64x1] [--tasks 128] [--seed S] [--uniform-share U] \\
+        [--json F] [--plot F]
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
+from agents.trained.varibased import VariBAsEDAgent, VariBAsEDBanditAgent
 from agents.training.acting import act
 from agents.training.train import HELD_OUT_SEED, CellRegret
 from benchmarks.checkpoints import DEFAULT_TASKS, card_of, compare_cells, held_out, trained
@@ -35,7 +38,8 @@ from benchmarks.compare import MEASURES
 from benchmarks.plots import plt, save_figure
 
 DEFAULT_CHECKPOINT = Path("agents/checkpoints/varibased.msgpack")
-DEFAULT_BUDGETS = "8x1,8x2,8x4,32x2,32x4"
+DEFAULT_BUDGETS = "8x1,8x2,8x4,16x1,64x1"
+HOSTED_UNIFORM_SHARE = {a.id: a.uniform_share for a in (VariBAsEDAgent, VariBAsEDBanditAgent)}
 ROOTS, REPEATS = 128, 7
 
 
@@ -62,10 +66,10 @@ def parse_budgets(text: str) -> list[Budget]:
     return budgets
 
 
-def decision_seconds(checkpoint: Path, agent: str, budget: Budget) -> float:
+def decision_seconds(checkpoint: Path, agent: str, budget: Budget, uniform_share: float) -> float:
     """Median seconds of one compiled planner decision for ``ROOTS`` fresh campaigns of the
     preset's first group (the planner's shapes are the same in every group)."""
-    alg, params = trained(checkpoint, agent, *budget)
+    alg, params = trained(checkpoint, agent, *budget, uniform_share)
     group = alg.family.groups[0]
     hyper = jax.vmap(lambda best: alg.planning.initial(params, group, best))(jnp.zeros(ROOTS))
 
@@ -91,6 +95,7 @@ def sweep(
     budgets: list[Budget],
     tasks: int,
     seed: int,
+    uniform_share: float,
     console: Console,
 ) -> dict[str, Any]:
     """Every budget's regrets paired against ``default``'s (``compare_cells`` entries) and
@@ -98,8 +103,8 @@ def sweep(
 
     def played(budget: Budget) -> tuple[list[CellRegret], float]:
         with console.status(f"{tasks} held-out campaigns per cell at {budget.name}"):
-            cells = held_out(checkpoint, agent, *budget, tasks, seed)
-            return cells, decision_seconds(checkpoint, agent, budget)
+            cells = held_out(checkpoint, agent, *budget, tasks, seed, uniform_share)
+            return cells, decision_seconds(checkpoint, agent, budget, uniform_share)
 
     runs = {budget: played(budget) for budget in dict.fromkeys([default, *budgets])}
     base, base_seconds = runs[default]
@@ -117,13 +122,15 @@ def sweep(
             }
             | report
         )
-    return {"default": default.name, "tasks": tasks, "seed": seed, "budgets": rows}
+    return {"default": default.name, "tasks": tasks, "seed": seed,
+            "uniform_share": uniform_share, "budgets": rows}  # fmt: skip
 
 
 def budget_table(report: dict[str, Any]) -> Table:
     table = Table(
         title=f"planner budgets against the default {report['default']}, mean over cells, "
-        f"{report['tasks']} tasks per cell (99% BCa; negative is better)"
+        f"{report['tasks']} tasks per cell, uniform share {report['uniform_share']:g} "
+        "(99% BCa; negative is better)"
     )
     for column in ("budget", f"ms / {ROOTS}", "cost", "cum. regret", "difference",
                    "final simple regret", "difference", "verdict"):  # fmt: skip
@@ -166,6 +173,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--budgets", default=DEFAULT_BUDGETS, help="PARTICLESxDEPTH, ...")
     parser.add_argument("--tasks", type=int, default=DEFAULT_TASKS, help="campaigns per cell")
     parser.add_argument("--seed", type=int, default=HELD_OUT_SEED, help="held-out task seed")
+    parser.add_argument("--uniform-share", type=float,
+                        help="share of uniform prior atoms [the hosted agent's]")  # fmt: skip
     parser.add_argument("--json", type=Path, help="also write the report here")
     parser.add_argument("--plot", type=Path, help="also draw it here (PNG)")
     args = parser.parse_args(argv)
@@ -176,10 +185,15 @@ def main(argv: list[str] | None = None) -> None:
     except ValueError as error:
         parser.error(str(error))
     card = card_of(args.checkpoint)
+    share = args.uniform_share
+    if share is None:
+        share = HOSTED_UNIFORM_SHARE.get(card["agent"], 0.0)
+    if not 0.0 <= share < 1.0:
+        parser.error(f"--uniform-share must lie in [0, 1), got {share}")
     default = Budget(card["planner_default"]["particles"], card["planner_default"]["depth"])
     console = Console(stderr=True)
     report = sweep(args.checkpoint, card["agent"], card["prior"]["horizon"], default, budgets,
-                   args.tasks, args.seed, console)  # fmt: skip
+                   args.tasks, args.seed, share, console)  # fmt: skip
     report = {"checkpoint": str(args.checkpoint), "agent": card["agent"]} | report
     Console().print(budget_table(report))
     if args.json:
