@@ -13,8 +13,9 @@ pass (``BeliefPlanning.absorb_history``). A card without an ``outcome_reference`
 bandit's binary outcomes) takes outcomes in its prior's units instead, and ``update`` is
 one compiled sequence-model step. ``propose`` fantasises pending
 experiments and earlier batch items with outcomes sampled from the agent's own predictive,
-then plans with belief-SMC; the root estimate's most probable atom is proposed in a box,
-its arm with the most mass among arms. Over a pool the atoms are unused candidates drawn by
+then plans with belief-SMC; the root estimate's most probable atom is proposed in a box
+(in best_found mode after a short ascent of its expected improvement), its arm with the
+most mass among arms. Over a pool the atoms are unused candidates drawn by
 the policy density (repeats within one imagined path are allowed). ``varibased`` draws a
 tenth of its prior atoms uniformly from the design space instead (``uniform_share``).
 """
@@ -60,6 +61,7 @@ from agents.training.tasks import (
 )
 
 CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
+REWARD_ASCENT_LEARNING_RATE = 0.01  # frame units per step; the frame is the unit cube
 
 
 def checkpoint_paths(name: str, directory: Path = CHECKPOINTS) -> tuple[Path, Path]:
@@ -140,6 +142,8 @@ class _Trained(Agent):
     ood_keys: ClassVar[tuple[str, ...]] = ("nll",)
     # The share of the planner's prior atoms drawn uniformly (``BeliefPlanning``).
     uniform_share: ClassVar[float] = 0.0
+    # Adam steps of ``BeliefPlanning.ascend_reward`` after a box search in best_found mode.
+    reward_ascent_steps: ClassVar[int] = 0
 
     def __init__(self, directory: Path = CHECKPOINTS, prior: str | None = None):
         weights, card_path = checkpoint_paths(self.checkpoint, Path(directory))
@@ -293,7 +297,18 @@ class _Trained(Agent):
     # The searches read ``self.params`` inside the trace (``self`` is static): constants too.
     def _box_action(self, config: SMCConfig, key, hyper):
         out = run_smc(self.params, key, hyper, model=self.planning.model, config=config)
-        return self.planning.action_vector(self.planning.decision(out.root_actions, out.root_probs))
+        action = self.planning.action_vector(
+            self.planning.decision(out.root_actions, out.root_probs)
+        )
+        if self.family.action_kind != "box" or not self.reward_ascent_steps:
+            return action
+        polished = self.planning.ascend_reward(
+            self.params, hyper, action, self.reward_ascent_steps, REWARD_ASCENT_LEARNING_RATE
+        )
+        # Only where the reward is the expected improvement, which values what is unknown
+        # too; in cumulative mode it is the predictive mean, and climbing it undoes the
+        # planner's exploration (see ``VariBAsEDAgent.reward_ascent_steps``).
+        return jnp.where(hyper.features.best_found > 0, polished, action)
 
     @functools.partial(jax.jit, static_argnums=(0, 1))
     def _plan_box(self, config: SMCConfig, key, hyper):
@@ -451,6 +466,14 @@ class VariBAsEDAgent(_Trained):
     # the final simple regret by 0.019 and 0.034, most in the 1-D cells; 0.25
     # and 0.4 raised the cumulative regret by 0.49-0.88. 0.1 stays.
     uniform_share = 0.1
+    # On validation tasks (seeds 4242 and 1000003, 128 per cell, best_found mode) 30 steps
+    # lowered the median simple regret at T = 10 with a 99% bootstrap interval of the change
+    # below zero in gp D=1 on both seeds (0.0011 to 0.00022, 0.0016 to 0.000056), gp D=2
+    # (0.50 to 0.24) and fourier D=2 (0.25 to 0.12) on one; no cell got significantly worse
+    # (fourier D=1: 0.0018 to 0.0028, interval [-0.0016, 0.0052]). In cumulative mode,
+    # climbing the predictive mean raised the mean cumulative regret in 5 of 6 cells of seed
+    # 4242 (by 0.04-3.4), so it is off there; 100 steps or a rate of 0.03 did no better.
+    reward_ascent_steps = 30
 
     def unsupported_reason(self, space: DesignSpace) -> str | None:
         if any(p.type == "categorical" for p in space.parameters):

@@ -178,6 +178,28 @@ class BeliefPlanning:
             return jax.random.bernoulli(key, jax.nn.sigmoid(dist.mean)).astype(jnp.float32)
         return dist.mean + jnp.exp(dist.log_std) * jax.random.normal(key)
 
+    def ascend_reward(self, params, state: HyperState, action, steps: int, learning_rate: float):
+        """``action`` [A] moved by ``steps`` Adam steps up the immediate expected reward (at
+        the belief's mean latent) inside the unit cube of the live dims; the start is kept
+        unless the end scores higher. The planner picks among a few dozen sampled atoms; this
+        settles the pick on the peak of the acquisition it came from."""
+        mask = state.features.mask
+
+        def reward(a):
+            dist = self.outcome(params, state.belief.mean, state, a)
+            return self.expected_reward(dist, state.features)
+
+        optimizer = optax.adam(learning_rate)
+
+        def step(carry, _):
+            a, opt_state = carry
+            updates, opt_state = optimizer.update(-jax.grad(reward)(a) * mask, opt_state, a)
+            return (jnp.clip(optax.apply_updates(a, updates), 0.0, 1.0) * mask, opt_state), None
+
+        start = (action, optimizer.init(action))
+        end = jax.lax.scan(step, start, None, length=steps)[0][0]
+        return jnp.where(reward(end) > reward(action), end, action)
+
     # --- planner callbacks ---------------------------------------------------------------
     def policy(self, params, state: HyperState):
         return self.net.apply(params, state.belief.mean, self.features(state), method="policy")

@@ -129,6 +129,46 @@ def test_batches_with_pending_experiments_and_pools(continuous_agent):
     np.testing.assert_allclose(proposal.points, pool.pool[index])
 
 
+def test_a_best_found_pick_climbs_the_expected_improvement_and_a_cumulative_pick_stays(
+    continuous_agent,
+):
+    """After a box search in best_found mode the pick ascends the expected improvement
+    (never lower, inside the cube, padded coordinates zero); in cumulative mode it is the
+    planner's own pick, as an agent without the ascent proposes."""
+    agent = continuous_agent
+    plain = type("Plain", (VariBAsEDAgent,), {"reward_ascent_steps": 0})(prior="fourier")
+    space = DesignSpace.build(
+        [{"name": f"x{i}", "type": "continuous", "low": 0.0, "high": 1.0} for i in range(2)]
+    )
+    rng = np.random.default_rng(3)
+    climbed = 0
+    for mode in ("cumulative", "best_found"):
+        belief = agent.init_belief(space, 0, mode)
+        for x in rng.uniform(size=(4, 2)):
+            belief = agent.update(space, belief, x, float(np.sin(6 * x).sum()))
+        hyper = agent._hyper(belief)
+
+        def reward(point, hyper=hyper):
+            action = jnp.asarray(agent.action_vector(space, point))
+            dist = agent.planning.outcome(agent.params, hyper.belief.mean, hyper, action)
+            return float(agent.planning.expected_reward(dist, hyper.features))
+
+        for seed in range(3):
+            key = jax.random.key(seed)
+            point = agent.propose(space, belief, np.zeros((0, 2)), 1, SMALL, key).points[0]
+            picked = plain.propose(space, belief, np.zeros((0, 2)), 1, SMALL, key).points[0]
+            if mode == "cumulative":
+                np.testing.assert_array_equal(point, picked)
+                continue
+            assert reward(point) >= reward(picked) and np.all((point >= 0) & (point <= 1))
+            climbed += not np.array_equal(point, picked)
+
+    start = jnp.array([0.3, 0.6, 0.0, 0.0])
+    end = agent.planning.ascend_reward(agent.params, hyper, start, 30, 0.01)
+    np.testing.assert_array_equal(end[2:], 0.0)
+    assert climbed > 0 and not np.array_equal(end, start)
+
+
 def test_pool_atoms_mix_the_policy_density_with_a_uniform_draw(continuous_agent):
     """Over a pool the planner's prior is the policy density over the unused candidates mixed
     with a uniform draw over them (``uniform_share``): a used candidate has no mass, every
@@ -235,7 +275,6 @@ def test_pending_experiments_are_fantasised_in_one_scan_as_one_by_one(continuous
         )
     for got, want in zip(jax.tree.leaves(planned), jax.tree.leaves(expected), strict=True):
         np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-6)
-
 
 
 def test_a_campaign_in_other_units_gets_the_same_proposals_and_its_own_units_back(
