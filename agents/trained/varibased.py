@@ -302,13 +302,17 @@ class _Trained(Agent):
         )
         if self.family.action_kind != "box" or not self.reward_ascent_steps:
             return action
-        polished = self.planning.ascend_reward(
-            self.params, hyper, action, self.reward_ascent_steps, REWARD_ASCENT_LEARNING_RATE
-        )
+
+        def climbed(action):
+            return self.planning.ascend_reward(
+                self.params, hyper, action, self.reward_ascent_steps, REWARD_ASCENT_LEARNING_RATE
+            )
+
         # Only where the reward is the expected improvement, which values what is unknown
         # too; in cumulative mode it is the predictive mean, and climbing it undoes the
-        # planner's exploration (see ``VariBAsEDAgent.reward_ascent_steps``).
-        return jnp.where(hyper.features.best_found > 0, polished, action)
+        # planner's exploration (see ``VariBAsEDAgent.reward_ascent_steps``). A ``cond``, so
+        # a lone cumulative proposal skips the ascent (vmapped, both branches run).
+        return jax.lax.cond(hyper.features.best_found > 0, climbed, lambda a: a, action)
 
     @functools.partial(jax.jit, static_argnums=(0, 1))
     def _plan_box(self, config: SMCConfig, key, hyper):
