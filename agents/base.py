@@ -11,8 +11,9 @@ import io
 import json
 import math
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import ClassVar, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import jax
 import numpy as np
@@ -123,6 +124,41 @@ def padded_actions(points: np.ndarray, width: int) -> np.ndarray:
     padded = np.zeros((*points.shape[:-1], width), np.float32)
     padded[..., : points.shape[-1]] = points
     return padded
+
+
+def free_candidates(space: DesignSpace, count: int, excluded: np.ndarray | None) -> np.ndarray:
+    """The pool members [N] bool that may be proposed, or a ValueError (before anything is
+    planned) when fewer than ``count`` are left."""
+    free = np.ones(len(space.pool), bool)
+    if excluded is not None:
+        free &= ~np.asarray(excluded, bool)
+    if free.sum() < count:
+        raise ValueError(f"only {int(free.sum())} unused candidates left, {count} requested")
+    return free
+
+
+def greedy_pool_proposal(
+    space: DesignSpace,
+    state: Any,
+    count: int,
+    key: jax.Array,
+    excluded: np.ndarray | None,
+    choose: Callable[[Any, np.ndarray, jax.Array], int],
+    fantasise: Callable[[Any, int, jax.Array], Any],
+) -> Proposal:
+    """``count`` distinct pool members, each chosen by ``choose(state, free, key)`` and then
+    fantasised into ``state`` by ``fantasise(state, index, key)`` before the next pick."""
+    free = free_candidates(space, count, excluded)
+    chosen = []
+    for k in jax.random.split(key, count):
+        choose_key, fantasy_key = jax.random.split(k)
+        index = int(choose(state, free, choose_key))
+        chosen.append(index)
+        free = free.copy()
+        free[index] = False
+        state = fantasise(state, index, fantasy_key)
+    index = np.asarray(chosen)
+    return Proposal(space.pool[index], index)
 
 
 def padded_to_power_of_two(items: list) -> list:

@@ -44,6 +44,7 @@ from agents.base import (
     PlanningBudget,
     Proposal,
     ProposalRequest,
+    free_candidates,
     padded_to_power_of_two,
 )
 from agents.baselines import acquisition, gp_model
@@ -252,11 +253,7 @@ class GPAgent(Agent):
         """The initial design straight away, or what the model-based search needs."""
         space, belief, pending, count, _, _, excluded = request
         pending = np.asarray(pending, float).reshape(-1, space.frame_dim)
-        free = np.ones(len(space.pool), bool) if space.is_pool else None
-        if free is not None and excluded is not None:
-            free &= ~np.asarray(excluded, bool)
-        if free is not None and free.sum() < count:
-            raise ValueError(f"only {int(free.sum())} unused candidates left, {count} requested")
+        free = free_candidates(space, count, excluded) if space.is_pool else None
         n = len(belief["y"])
         if n < self.initial_design:
             points = _sobol(space, int(belief["seed"]), n + len(pending), count)

@@ -5,7 +5,14 @@ from __future__ import annotations
 import jax
 import numpy as np
 
-from agents.base import Agent, Belief, BeliefSummary, PlanningBudget, Proposal
+from agents.base import (
+    Agent,
+    Belief,
+    BeliefSummary,
+    PlanningBudget,
+    Proposal,
+    free_candidates,
+)
 from agents.space import DesignSpace
 
 
@@ -31,9 +38,7 @@ class RandomAgent(Agent):
     ) -> Proposal:
         rng = np.random.default_rng(np.asarray(jax.random.key_data(key)).ravel())
         if space.is_pool:
-            free = np.flatnonzero(~excluded) if excluded is not None else np.arange(len(space.pool))
-            if len(free) < count:
-                raise ValueError(f"only {len(free)} unused candidates left, {count} requested")
+            free = np.flatnonzero(free_candidates(space, count, excluded))
             index = rng.choice(free, size=count, replace=False)
             return Proposal(space.pool[index], index)
         return Proposal(space.project(rng.uniform(size=(count, space.frame_dim))))

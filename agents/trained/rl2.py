@@ -46,6 +46,7 @@ from agents.base import (
     BeliefSummary,
     PlanningBudget,
     Proposal,
+    greedy_pool_proposal,
     padded_actions,
     requested_reward_mode,
 )
@@ -330,21 +331,16 @@ class RL2Agent(Agent):
         return Proposal(np.stack(points))
 
     def _propose_pool(self, space, hyper, count, key, excluded) -> Proposal:
-        free = np.ones(len(space.pool), bool) if excluded is None else ~np.asarray(excluded)
-        if free.sum() < count:
-            raise ValueError(f"only {int(free.sum())} unused candidates left, {count} requested")
         pool = self.action_vector(space, space.pool)
-        chosen = []
-        for k in jax.random.split(key, count):
-            choose_key, fantasy = jax.random.split(k)
-            scores = self._pool_scores(hyper, pool, free, choose_key)
-            index = int(np.argmax(scores))
-            chosen.append(index)
-            free = free.copy()
-            free[index] = False
-            hyper = self._fantasise(hyper, jnp.asarray(pool[index]), fantasy)
-        index = np.asarray(chosen)
-        return Proposal(space.pool[index], index)
+        return greedy_pool_proposal(
+            space,
+            hyper,
+            count,
+            key,
+            excluded,
+            lambda hyper, free, key: np.argmax(self._pool_scores(hyper, pool, free, key)),
+            lambda hyper, index, key: self._fantasise(hyper, jnp.asarray(pool[index]), key),
+        )
 
     # --- summaries ----------------------------------------------------------------------
     def _summary_fn(self, params, belief: Belief, actions):

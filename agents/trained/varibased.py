@@ -40,6 +40,7 @@ from agents.base import (
     PlanningBudget,
     Proposal,
     ProposalRequest,
+    greedy_pool_proposal,
     padded_actions,
     padded_to_power_of_two,
     requested_reward_mode,
@@ -400,20 +401,16 @@ class _Trained(Agent):
         return space.project(action[: space.frame_dim])
 
     def _propose_pool(self, space, hyper, count, config, key, excluded) -> Proposal:
-        free = np.ones(len(space.pool), bool) if excluded is None else ~np.asarray(excluded)
-        if free.sum() < count:
-            raise ValueError(f"only {int(free.sum())} unused candidates left, {count} requested")
         pool = self.action_vector(space, space.pool)
-        chosen = []
-        for k in jax.random.split(key, count):
-            choose_key, fantasy = jax.random.split(k)
-            index = int(self._plan_pool(config, pool, free, choose_key, hyper))
-            chosen.append(index)
-            free = free.copy()
-            free[index] = False
-            hyper = self._fantasise(hyper, jnp.asarray(pool[index]), fantasy)
-        index = np.asarray(chosen)
-        return Proposal(space.pool[index], index)
+        return greedy_pool_proposal(
+            space,
+            hyper,
+            count,
+            key,
+            excluded,
+            lambda hyper, free, key: self._plan_pool(config, pool, free, key, hyper),
+            lambda hyper, index, key: self._fantasise(hyper, jnp.asarray(pool[index]), key),
+        )
 
     # --- summaries ----------------------------------------------------------------------
     def _moments_fn(self, params, hyper, actions):

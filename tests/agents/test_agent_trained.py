@@ -127,6 +127,8 @@ def test_batches_with_pending_experiments_and_pools(continuous_agent):
     index = proposal.candidate_index
     assert len(set(index.tolist())) == 4 and not excluded[index].any()
     np.testing.assert_allclose(proposal.points, pool.pool[index])
+    with pytest.raises(ValueError, match="only 10 unused candidates left, 11 requested"):
+        agent.propose(pool, belief, np.zeros((0, 2)), 11, SMALL, jax.random.key(1), excluded)
 
 
 def test_a_best_found_pick_climbs_the_expected_improvement_and_a_cumulative_pick_stays(

@@ -34,7 +34,7 @@ def _propose(agent, space, belief, count, key=0, pending=None, excluded=None):
     )
 
 
-@pytest.mark.parametrize("policy", AGENTS)
+@pytest.mark.parametrize("policy", [*AGENTS, RandomAgent])
 def test_pool_proposals_skip_excluded_members_and_are_distinct(policy):
     agent = policy()
     rng = np.random.default_rng(0)
@@ -54,6 +54,8 @@ def test_pool_proposals_skip_excluded_members_and_are_distinct(policy):
         assert len(set(index.tolist())) == 5
         assert not excluded[index].any()
         np.testing.assert_array_equal(proposal.points, space.pool[index])
+    with pytest.raises(ValueError, match="only 33 unused candidates left, 34 requested"):
+        _propose(agent, space, belief, 34, excluded=excluded)
 
 
 @pytest.mark.parametrize("policy", AGENTS)
