@@ -47,7 +47,7 @@ from agents.networks.model import (
     params_from_bytes,
     params_to_bytes,
 )
-from agents.training.ppo import PPOConfig, generalized_advantages, ppo_losses
+from agents.training.ppo import PPOConfig, TrainState, generalized_advantages, ppo_losses
 from agents.training.schedules import cosine_decay
 from simulators.gridworld import MOVES, NUM_ACTIONS, GridTask, GridWorld
 
@@ -233,12 +233,6 @@ def network_policy(config: GridConfig, params: Any, greedy: bool = False) -> Pol
 
 
 # --- PPO ------------------------------------------------------------------------------------
-
-
-class TrainState(NamedTuple):
-    params: Any
-    opt_state: Any
-    step: jax.Array
 
 
 class UpdateMetrics(NamedTuple):

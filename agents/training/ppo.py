@@ -1,4 +1,5 @@
-"""Proximal policy optimisation losses (Schulman et al. 2017), as the RL² baseline uses them.
+"""Proximal policy optimisation (Schulman et al. 2017): the losses and the training state the
+RL² and gridworld baselines share.
 
 Pure functions over time-major arrays ``[T, ...]`` (vmap over the batch). Following the
 source (Table 2.1, Table 3.4): full-batch updates, no advantage standardisation, the exact
@@ -8,7 +9,7 @@ targets computed once from the behaviour values.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -23,6 +24,14 @@ class PPOConfig(NamedTuple):
     entropy_scale: float = 3e-4  # c_ent for the function environment (source Table 4.1)
     # Table 4.1 scales raw rewards by 10 for its PPO baseline; ours arrive standardised.
     reward_scale: float = 1.0
+
+
+class TrainState(NamedTuple):
+    """What a PPO training run carries from one update to the next."""
+
+    params: Any
+    opt_state: Any
+    step: jax.Array  # updates done
 
 
 class PPOLosses(NamedTuple):

@@ -38,7 +38,7 @@ import optax
 from agents.belief import vrnn
 from agents.networks import heads
 from agents.networks.model import BeliefAgentNet, NetworkConfig, init_params, initial_carry
-from agents.training.ppo import PPOConfig, generalized_advantages, ppo_losses
+from agents.training.ppo import PPOConfig, TrainState, generalized_advantages, ppo_losses
 from agents.training.tasks import (
     RewardMode,
     TaskFamily,
@@ -229,12 +229,6 @@ def rollout(
 
 
 # --- the update -----------------------------------------------------------------------------
-
-
-class TrainState(NamedTuple):
-    params: Any
-    opt_state: Any
-    step: jax.Array  # updates done
 
 
 class UpdateMetrics(NamedTuple):
