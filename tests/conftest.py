@@ -31,3 +31,16 @@ def database_url(request, tmp_path):
         return
     with scratch_postgres_database(POSTGRES_URL) as url:
         yield url
+
+
+# --- compiled programs: released after every test module ---
+import jax  # noqa: E402
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """Every XLA executable the suite compiles holds memory mappings until its jit cache
+    lets it go; kept for the whole run they passed the kernel's per-process limit
+    (``vm.max_map_count``, 65530) and a later compile crashed with a segfault."""
+    yield
+    jax.clear_caches()
