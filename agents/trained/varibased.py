@@ -474,6 +474,13 @@ class VariBAsEDAgent(_Trained):
     # (fourier D=1: 0.0018 to 0.0028, interval [-0.0016, 0.0052]). In cumulative mode,
     # climbing the predictive mean raised the mean cumulative regret in 5 of 6 cells of seed
     # 4242 (by 0.04-3.4), so it is off there; 100 steps or a rate of 0.03 did no better.
+    # The ascent climbs the predictive conditioned on the remembered observations
+    # (``agents.belief.residual``). Against the decoder's own (seeds 4242 and 1000003, 128
+    # tasks per cell): median simple regret at T = 10 of 1-D campaigns 1.7-3.5x lower, at
+    # D = 2 and 4 within the intervals either way (0.17 to 0.13, 0.12 to 0.15, ...); at
+    # T = 20 lower in all 12 cells, the paired mean falling significantly in fourier D=1
+    # and D=2 of seed 1000003 and in no cell rising significantly. Also starting from the
+    # incumbent (best of two ends) raised the T = 10 median at gp D=2 to 0.53 (seed 4242).
     reward_ascent_steps = 30
 
     def unsupported_reason(self, space: DesignSpace) -> str | None:

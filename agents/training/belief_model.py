@@ -10,6 +10,7 @@ sequence model, exactly as a real observation does (``absorb``).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
@@ -17,6 +18,7 @@ import jax.numpy as jnp
 import optax
 from jax.scipy.stats import norm
 
+from agents.belief import residual
 from agents.networks.heads import (
     Gaussian,
     box_log_prob,
@@ -167,6 +169,21 @@ class BeliefPlanning:
             params, latent, self.features(state), action_vec, state.carry.memory, method="outcome"
         )
 
+    def corrected_outcome(self, params, state: HyperState) -> Callable[[jax.Array], Gaussian]:
+        """The predictive at the belief's mean latent, conditioned by ``agents.belief.residual``
+        on the observations the carry's memory holds (the decoder's own without a memory)."""
+
+        def decoder(action_vec):
+            return self.outcome(params, state.belief.mean, state, action_vec)
+
+        memory = state.carry.memory
+        if memory is None:
+            return decoder
+        fit = residual.fit(
+            decoder, memory.actions, memory.outcomes, memory.valid().astype(jnp.float32)
+        )
+        return lambda action_vec: residual.corrected(fit, decoder(action_vec), action_vec)
+
     def expected_reward(self, dist: Gaussian, features: Features) -> jax.Array:
         if self.family.outcome_kind == "bernoulli":
             return jax.nn.sigmoid(dist.mean)
@@ -179,15 +196,15 @@ class BeliefPlanning:
         return dist.mean + jnp.exp(dist.log_std) * jax.random.normal(key)
 
     def ascend_reward(self, params, state: HyperState, action, steps: int, learning_rate: float):
-        """``action`` [A] moved by ``steps`` Adam steps up the immediate expected reward (at
-        the belief's mean latent) inside the unit cube of the live dims; the start is kept
+        """``action`` [A] moved by ``steps`` Adam steps up the immediate expected reward (of
+        ``corrected_outcome``) inside the unit cube of the live dims; the start is kept
         unless the end scores higher. The planner picks among a few dozen sampled atoms; this
         settles the pick on the peak of the acquisition it came from."""
         mask = state.features.mask
+        predictive = self.corrected_outcome(params, state)
 
         def reward(a):
-            dist = self.outcome(params, state.belief.mean, state, a)
-            return self.expected_reward(dist, state.features)
+            return self.expected_reward(predictive(a), state.features)
 
         optimizer = optax.adam(learning_rate)
 

@@ -134,9 +134,10 @@ def test_batches_with_pending_experiments_and_pools(continuous_agent):
 def test_a_best_found_pick_climbs_the_expected_improvement_and_a_cumulative_pick_stays(
     continuous_agent,
 ):
-    """After a box search in best_found mode the pick ascends the expected improvement
-    (never lower, inside the cube, padded coordinates zero); in cumulative mode it is the
-    planner's own pick, as an agent without the ascent proposes."""
+    """After a box search in best_found mode the pick ascends the expected improvement of
+    the predictive conditioned on the remembered observations (never lower, inside the
+    cube, padded coordinates zero); in cumulative mode it is the planner's own pick, as an
+    agent without the ascent proposes."""
     agent = continuous_agent
     plain = type("Plain", (VariBAsEDAgent,), {"reward_ascent_steps": 0})(prior="fourier")
     space = DesignSpace.build(
@@ -152,7 +153,7 @@ def test_a_best_found_pick_climbs_the_expected_improvement_and_a_cumulative_pick
 
         def reward(point, hyper=hyper):
             action = jnp.asarray(agent.action_vector(space, point))
-            dist = agent.planning.outcome(agent.params, hyper.belief.mean, hyper, action)
+            dist = agent.planning.corrected_outcome(agent.params, hyper)(action)
             return float(agent.planning.expected_reward(dist, hyper.features))
 
         for seed in range(3):

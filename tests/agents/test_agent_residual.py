@@ -1,0 +1,46 @@
+"""The residual GP that conditions a decoder's predictive on the observations remembered."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from agents.belief import residual
+from agents.networks.heads import Gaussian
+
+
+def decoder(action):
+    """A smooth stand-in for a learned decoder: wrong in its mean, unsure by 0.5."""
+    return Gaussian(jnp.sum(action) * 0.5, jnp.log(0.5))
+
+
+def truth(x):
+    return np.sin(9.0 * x[..., 0]) + x[..., 1]
+
+
+def test_it_interpolates_what_was_measured_and_keeps_the_decoder_elsewhere():
+    rng = np.random.default_rng(0)
+    x = np.zeros((8, 3), np.float32)
+    x[:6, :2] = rng.uniform(size=(6, 2))
+    mask = (np.arange(8) < 6).astype(np.float32)
+    y = np.where(mask > 0, truth(x), 0.0).astype(np.float32)
+    fit = residual.fit(decoder, jnp.asarray(x), jnp.asarray(y), jnp.asarray(mask))
+
+    def predictive(action):
+        return residual.corrected(fit, decoder(action), action)
+
+    at_data = jax.vmap(predictive)(jnp.asarray(x[:6]))
+    np.testing.assert_allclose(at_data.mean, y[:6], atol=0.02)
+    assert np.all(np.exp(at_data.log_std) < 0.05)
+    # Far from every observation the decoder's predictive comes back.
+    far = jnp.array([5.0, 5.0, 0.0])
+    np.testing.assert_allclose(predictive(far).mean, decoder(far).mean, atol=1e-4)
+    np.testing.assert_allclose(predictive(far).log_std, decoder(far).log_std, atol=1e-4)
+
+
+def test_with_nothing_remembered_the_predictive_is_the_decoders():
+    x = jnp.zeros((4, 2))
+    fit = residual.fit(decoder, x, jnp.zeros(4), jnp.zeros(4))
+    action = jnp.array([0.3, 0.7])
+    out = residual.corrected(fit, decoder(action), action)
+    np.testing.assert_allclose(out.mean, decoder(action).mean, atol=1e-6)
+    np.testing.assert_allclose(out.log_std, decoder(action).log_std, atol=1e-6)
