@@ -79,6 +79,7 @@ class _Plan:
 
     request: ProposalRequest
     config: SMCConfig
+    best_found: bool  # the campaign's reward mode, which picks the search
     hyper: HyperState
     plan_key: jax.Array
     choose_keys: jax.Array  # [count] one per batch item: its search
@@ -143,6 +144,8 @@ class _Trained(Agent):
     ood_keys: ClassVar[tuple[str, ...]] = ("nll",)
     # The share of the planner's prior atoms drawn uniformly (``BeliefPlanning``).
     uniform_share: ClassVar[float] = 0.0
+    # Whether the cumulative-mode box search imagines with ``BeliefPlanning.conditioned_model``.
+    conditioned_planning: ClassVar[bool] = False
     # Adam steps of ``BeliefPlanning.ascend_reward`` after a box search in best_found mode.
     reward_ascent_steps: ClassVar[int] = 0
 
@@ -296,33 +299,32 @@ class _Trained(Agent):
         return self.planning.absorb(params, hyper, action_vec, outcome)
 
     # The searches read ``self.params`` inside the trace (``self`` is static): constants too.
-    def _box_action(self, config: SMCConfig, key, hyper):
-        out = run_smc(self.params, key, hyper, model=self.planning.model, config=config)
+    def _box_action(self, config: SMCConfig, best_found: bool, key, hyper):
+        """The search of the campaign's reward mode. In cumulative mode the planner imagines
+        with the predictive conditioned on what was measured (``conditioned_planning``). In
+        best_found mode it imagines with the decoder alone, and the pick then climbs the
+        expected improvement (``reward_ascent_steps``); in cumulative mode that reward is the
+        predictive mean, and climbing it would undo the planner's exploration."""
+        conditioned = self.conditioned_planning and not best_found
+        model = self.planning.conditioned_model if conditioned else self.planning.model
+        out = run_smc(self.params, key, hyper, model=model, config=config)
         action = self.planning.action_vector(
             self.planning.decision(out.root_actions, out.root_probs)
         )
-        if self.family.action_kind != "box" or not self.reward_ascent_steps:
+        if not best_found or self.family.action_kind != "box" or not self.reward_ascent_steps:
             return action
+        return self.planning.ascend_reward(
+            self.params, hyper, action, self.reward_ascent_steps, REWARD_ASCENT_LEARNING_RATE
+        )
 
-        def climbed(action):
-            return self.planning.ascend_reward(
-                self.params, hyper, action, self.reward_ascent_steps, REWARD_ASCENT_LEARNING_RATE
-            )
+    @functools.partial(jax.jit, static_argnums=(0, 1, 2))
+    def _plan_box(self, config: SMCConfig, best_found: bool, key, hyper):
+        return self._box_action(config, best_found, key, hyper)
 
-        # Only where the reward is the expected improvement, which values what is unknown
-        # too; in cumulative mode it is the predictive mean, and climbing it undoes the
-        # planner's exploration (see ``VariBAsEDAgent.reward_ascent_steps``). A ``cond``, so
-        # a lone cumulative proposal skips the ascent (vmapped, both branches run).
-        return jax.lax.cond(hyper.features.best_found > 0, climbed, lambda a: a, action)
-
-    @functools.partial(jax.jit, static_argnums=(0, 1))
-    def _plan_box(self, config: SMCConfig, key, hyper):
-        return self._box_action(config, key, hyper)
-
-    @functools.partial(jax.jit, static_argnums=(0, 1))
-    def _plan_boxes(self, config: SMCConfig, keys, hypers):
+    @functools.partial(jax.jit, static_argnums=(0, 1, 2))
+    def _plan_boxes(self, config: SMCConfig, best_found: bool, keys, hypers):
         """``_plan_box`` vmapped over campaigns: one compiled search for a merged batch."""
-        return jax.vmap(functools.partial(self._box_action, config))(keys, hypers)
+        return jax.vmap(functools.partial(self._box_action, config, best_found))(keys, hypers)
 
     @functools.partial(jax.jit, static_argnums=(0, 1))
     def _plan_pool(self, config: SMCConfig, pool, free, key, hyper):
@@ -350,13 +352,14 @@ class _Trained(Agent):
         a lone ``propose`` plans."""
         plans = [self._plan(request) for request in requests]
         box = [p for p in plans if not p.request.space.is_pool]
-        by_config: dict[SMCConfig, list[_Plan]] = {}
+        by_search: dict[tuple[SMCConfig, bool], list[_Plan]] = {}
         for plan in box:
-            by_config.setdefault(plan.config, []).append(plan)
-        for config, group in by_config.items():
+            by_search.setdefault((plan.config, plan.best_found), []).append(plan)
+        for (config, best_found), group in by_search.items():
             hypers = padded_to_power_of_two([p.hyper for p in group])
             actions = self._plan_boxes(
                 config,
+                best_found,
                 jnp.stack(padded_to_power_of_two([p.first_choose_key for p in group])),
                 jax.tree.map(lambda *x: np.stack(x), *hypers),  # host arrays: one transfer
             )
@@ -374,7 +377,8 @@ class _Trained(Agent):
             actions, live = padded_rows(self.action_vector(space, pending))
             hyper = self._fantasise_all(hyper, actions, live, fantasy_key)
         config = smc_config(budget, self.planner_default)
-        return _Plan(request, config, hyper, plan_key, choose_keys, fantasy_keys, first)
+        best_found = bool(hyper.features.best_found > 0)
+        return _Plan(request, config, best_found, hyper, plan_key, choose_keys, fantasy_keys, first)
 
     def _finish(self, plan: _Plan) -> Proposal:
         """The whole batch: each item is planned after the ones before it are fantasised."""
@@ -387,7 +391,7 @@ class _Trained(Agent):
         for slot in range(count):
             action = plan.first_action if slot == 0 else None
             if action is None:
-                action = self._plan_box(plan.config, plan.choose_keys[slot], hyper)
+                action = self._plan_box(plan.config, plan.best_found, plan.choose_keys[slot], hyper)
             points.append(self.frame_point(space, np.asarray(action)))
             if slot + 1 < count:  # the last item's outcome conditions nothing
                 hyper = self._fantasise(
@@ -482,6 +486,12 @@ class VariBAsEDAgent(_Trained):
     # and D=2 of seed 1000003 and in no cell rising significantly. Also starting from the
     # incumbent (best of two ends) raised the T = 10 median at gp D=2 to 0.53 (seed 4242).
     reward_ascent_steps = 30
+    # Against imagining with the decoder alone, in cumulative mode (seeds 4242 and 1000003,
+    # 128 tasks per cell, paired 99% BCa intervals): mean cumulative regret lower in fourier
+    # D=2 and 4 and gp D=2 and 4 on both seeds (by 0.9-3.5), ties at D=1. In best_found mode
+    # it raised the median simple regret at T = 10 (gp D=2: 0.27 to 0.40), so it is off there.
+    # It costs a proposal about 8x the decoder's time (a GP fit per particle).
+    conditioned_planning = True
 
     def unsupported_reason(self, space: DesignSpace) -> str | None:
         if any(p.type == "categorical" for p in space.parameters):

@@ -6,10 +6,16 @@ mask). One imagined step (ALGORITHMS.md section 5) samples a task latent ``M ~ b
 the reward from the outcome decoder's *mean* (expected improvement in ``best_found`` mode),
 imagines an outcome from the decoder's predictive, and advances the belief with the
 sequence model, exactly as a real observation does (``absorb``).
+
+``conditioned_model`` imagines with the decoder's predictive under the sampled latent first
+conditioned on the observations the carry's memory holds (``agents.belief.residual``), so
+imagined rewards and outcomes agree with what was measured; the hosted ``varibased`` agent
+searches with it in cumulative mode. Training plans with ``model``, the decoder alone.
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -84,6 +90,13 @@ class BeliefPlanning:
         self.net, self.family, self.uniform_share = net, family, uniform_share
         self.model: Model = network_model(
             self._sample_actions, self._log_prior, self._value, self._imagine, discount=1.0
+        )
+        self.conditioned_model: Model = network_model(
+            self._sample_actions,
+            self._log_prior,
+            self._value,
+            functools.partial(self._imagine, conditioned=True),
+            discount=1.0,
         )
 
     # --- frame conversions ------------------------------------------------------------
@@ -169,12 +182,16 @@ class BeliefPlanning:
             params, latent, self.features(state), action_vec, state.carry.memory, method="outcome"
         )
 
-    def corrected_outcome(self, params, state: HyperState) -> Callable[[jax.Array], Gaussian]:
-        """The predictive at the belief's mean latent, conditioned by ``agents.belief.residual``
-        on the observations the carry's memory holds (the decoder's own without a memory)."""
+    def corrected_outcome(
+        self, params, state: HyperState, latent: jax.Array | None = None
+    ) -> Callable[[jax.Array], Gaussian]:
+        """The predictive at ``latent`` (the belief's mean by default), conditioned by
+        ``agents.belief.residual`` on the observations the carry's memory holds (the
+        decoder's own without a memory)."""
+        latent = state.belief.mean if latent is None else latent
 
         def decoder(action_vec):
-            return self.outcome(params, state.belief.mean, state, action_vec)
+            return self.outcome(params, latent, state, action_vec)
 
         memory = state.carry.memory
         if memory is None:
@@ -250,11 +267,14 @@ class BeliefPlanning:
     def _value(self, params, state: HyperState):
         return self.net.apply(params, state.belief.mean, self.features(state), method="value")
 
-    def _imagine(self, params, key, state: HyperState, action):
+    def _imagine(self, params, key, state: HyperState, action, conditioned: bool = False):
         latent_key, outcome_key = jax.random.split(key)
         action_vec = self.action_vector(action)
         latent = gaussian_sample(latent_key, state.belief)
-        dist = self.outcome(params, latent, state, action_vec)
+        if conditioned:
+            dist = self.corrected_outcome(params, state, latent)(action_vec)
+        else:
+            dist = self.outcome(params, latent, state, action_vec)
         reward = self.expected_reward(dist, state.features)
         next_state = self.absorb(params, state, action_vec, self.sample_outcome(outcome_key, dist))
         return next_state, reward, next_state.features.t >= self.family.horizon
