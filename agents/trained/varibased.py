@@ -490,7 +490,7 @@ class VariBAsEDAgent(_Trained):
     # 128 tasks per cell, paired 99% BCa intervals): mean cumulative regret lower in fourier
     # D=2 and 4 and gp D=2 and 4 on both seeds (by 0.9-3.5), ties at D=1. In best_found mode
     # it raised the median simple regret at T = 10 (gp D=2: 0.27 to 0.40), so it is off there.
-    # It costs a proposal about 8x the decoder's time (a GP fit per particle).
+    # A GP fit per particle: 5.8 ms a proposal against 0.7 ms in the paired runs (same load).
     conditioned_planning = True
 
     def unsupported_reason(self, space: DesignSpace) -> str | None:
