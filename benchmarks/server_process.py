@@ -95,11 +95,13 @@ class ServerProcess:
         return env
 
     def _spawn(self, command: str, log_path: Path, *args: str) -> subprocess.Popen:
+        # Its own process group, so that ``kill`` and ``close`` reach the processes it
+        # spawns too: an API worker of ``--workers 2`` outlived a stopped supervisor once.
         with log_path.open("ab") as log:
             return subprocess.Popen(
                 [sys.executable, "-m", "service.cli", command, *args],
                 env=self._env(), stdout=log, stderr=subprocess.STDOUT,
-                cwd=Path(__file__).resolve().parent.parent,
+                cwd=Path(__file__).resolve().parent.parent, start_new_session=True,
             )
 
     def start(self) -> ServerProcess:
@@ -160,20 +162,19 @@ class ServerProcess:
         return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-lines:])
 
     def stop(self, timeout: float = 15.0) -> None:
-        """SIGTERM, then SIGKILL if it does not exit within ``timeout``."""
+        """SIGTERM, then SIGKILL if it does not exit within ``timeout``; then SIGKILL to
+        whatever it spawned and left behind."""
         if not self.running:
             return
         self.process.send_signal(signal.SIGTERM)
-        try:
+        with contextlib.suppress(subprocess.TimeoutExpired):
             self.process.wait(timeout)
-        except subprocess.TimeoutExpired:
-            self.kill()
+        self.kill()
 
     def kill(self) -> None:
-        """SIGKILL: the process gets no chance to flush or clean up."""
-        if self.running:
-            self.process.kill()
-            self.process.wait()
+        """SIGKILL to the server and every process it spawned: no chance to flush or clean up."""
+        if self.process is not None:
+            _kill_group(self.process)
 
     def restart(self, *, kill: bool = False) -> ServerProcess:
         self.kill() if kill else self.stop()
@@ -185,14 +186,20 @@ class ServerProcess:
         for worker in self.workers:
             worker.terminate()
         for worker in self.workers:
-            try:
+            with contextlib.suppress(subprocess.TimeoutExpired):
                 worker.wait(15)
-            except subprocess.TimeoutExpired:
-                worker.kill()
-                worker.wait()
+            _kill_group(worker)
 
     def __enter__(self) -> ServerProcess:
         return self.start()
 
     def __exit__(self, *exc_info: object) -> None:
         self.close()
+
+
+def _kill_group(process: subprocess.Popen) -> None:
+    """SIGKILL to the process group ``_spawn`` started ``process`` in (a no-op once every
+    member has exited), then reap ``process``."""
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(process.pid, signal.SIGKILL)
+    process.wait()
