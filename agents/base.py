@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from typing import Any, ClassVar, NamedTuple
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from agents.space import DesignSpace
@@ -143,11 +144,13 @@ def greedy_pool_proposal(
     count: int,
     key: jax.Array,
     excluded: np.ndarray | None,
+    vectors: np.ndarray,
     choose: Callable[[Any, np.ndarray, jax.Array], int],
-    fantasise: Callable[[Any, int, jax.Array], Any],
+    fantasise: Callable[[Any, jax.Array, jax.Array], Any],
 ) -> Proposal:
     """``count`` distinct pool members, each chosen by ``choose(state, free, key)`` and then
-    fantasised into ``state`` by ``fantasise(state, index, key)`` before the next pick."""
+    fantasised into ``state`` by ``fantasise(state, vectors[index], key)`` before the next
+    pick (``vectors`` [N, A]: the pool in the agent's action frame)."""
     free = free_candidates(space, count, excluded)
     chosen = []
     for k in jax.random.split(key, count):
@@ -156,7 +159,7 @@ def greedy_pool_proposal(
         chosen.append(index)
         free = free.copy()
         free[index] = False
-        state = fantasise(state, index, fantasy_key)
+        state = fantasise(state, jnp.asarray(vectors[index]), fantasy_key)
     index = np.asarray(chosen)
     return Proposal(space.pool[index], index)
 

@@ -338,8 +338,9 @@ class RL2Agent(Agent):
             count,
             key,
             excluded,
+            pool,
             lambda hyper, free, key: np.argmax(self._pool_scores(hyper, pool, free, key)),
-            lambda hyper, index, key: self._fantasise(hyper, jnp.asarray(pool[index]), key),
+            self._fantasise,
         )
 
     # --- summaries ----------------------------------------------------------------------

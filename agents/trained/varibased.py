@@ -412,8 +412,9 @@ class _Trained(Agent):
             count,
             key,
             excluded,
+            pool,
             lambda hyper, free, key: self._plan_pool(config, pool, free, key, hyper),
-            lambda hyper, index, key: self._fantasise(hyper, jnp.asarray(pool[index]), key),
+            self._fantasise,
         )
 
     # --- summaries ----------------------------------------------------------------------
