@@ -212,11 +212,16 @@ def test_a_stopped_planner_still_serves_later_calls():
 
 def test_warm_up_work_waits_until_no_request_does():
     planner = executor.PlannerThread()
-    release, order = threading.Event(), []
-    busy = threading.Thread(target=planner.call, args=(release.wait,))
+    running, release, order = threading.Event(), threading.Event(), []
+
+    def blocking():
+        running.set()
+        release.wait()
+
+    busy = threading.Thread(target=planner.call, args=(blocking,))
     busy.start()
-    while planner._thread is None or planner._queue:
-        threading.Event().wait(0.001)  # until the planner thread holds the blocking call
+    running.wait()  # the planner thread holds the blocking call (an empty queue said so too
+    # early: before the call was queued)
     warm = threading.Thread(target=lambda: planner.call(order.append, "warm-up", warm_up=True))
     warm.start()
     request = threading.Thread(target=lambda: planner.call(order.append, "request"))
