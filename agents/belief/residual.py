@@ -7,16 +7,21 @@ observations, with the decoder's mean as prior mean and its std as prior scale, 
 everything the decoder learned from the prior (where the optimum tends to be, how large the
 outcomes are) and makes the predictive interpolate what was measured.
 
-The kernel is ``k(x, x') = s(x) s(x') m(x, x')``: ``s`` the decoder's predictive std and
-``m`` the unit Matérn-5/2 of ``agents.baselines.gp_model``, with an isotropic length-scale
-chosen among ``LENGTHSCALES`` by marginal likelihood. With nothing observed the corrected
-predictive is the decoder's own. The scaled residuals ``(y - mu(x)) / s(x)`` are the data.
+The kernel is ``k(x, x') = a s(x) s(x') m(x, x')``: ``s`` the decoder's predictive std,
+``m`` the unit Matérn-5/2 of ``agents.baselines.gp_model`` with an isotropic length-scale
+chosen among ``LENGTHSCALES``, and ``a`` an amplitude that says how far off the decoder's
+std was where it was checked. The scaled residuals ``(y - mu(x)) / s(x)`` are the data; for
+each length-scale ``a`` is the MAP estimate in closed form under the prior density
+``a^(-PRIOR_COUNT / 2) exp(-PRIOR_COUNT / (2 a))`` (inverse-gamma in shape, mode 1, worth
+``PRIOR_COUNT`` residuals), and the pair with the higher score is kept. With
+nothing observed ``a`` is 1 and the corrected predictive is the decoder's own.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -26,7 +31,6 @@ from agents.baselines.gp_model import (
     GPParams,
     GPPosterior,
     condition,
-    log_marginal_likelihood,
     predict,
 )
 from agents.networks.heads import Gaussian
@@ -37,11 +41,42 @@ LENGTHSCALES = (0.05, 0.1, 0.2, 0.4, 0.8)
 LOG_NOISE = math.log(1e-3)  # variance of the scaled residuals: the tasks are noise-free
 
 
+# Against a fixed amplitude of 1 (validation seeds 4242 and 1000003, 128 tasks per cell,
+# paired 99% BCa intervals): in cumulative mode the mean cumulative regret fell in 10 of 12
+# cells (fourier D=2 9.18 to 8.47 significantly; gp D=1 6.58 to 6.00 and 6.56 to 6.18), the
+# two rises within their intervals; in best_found mode the median simple regret at T = 10
+# fell in 9 of 12 cells (1-D by 1.4-2.2x) and the cumulative regret significantly in four.
+# One cell got worse: the final simple regret of gp D=2 in cumulative mode on one seed
+# (0.37 to 0.47). Flooring the amplitude at 1 lost most of the gain (fourier D=2 back to
+# 9.15), so a decoder that proved more accurate than its std said is believed.
+PRIOR_COUNT = 2.0
+
+
+class ResidualFit(NamedTuple):
+    posterior: GPPosterior  # the unit-amplitude GP of the scaled residuals
+    log_amplitude: jax.Array  # [] log ``a``: the residuals' variance relative to s(x)^2
+
+
+def _fit_amplitude(params: GPParams, data: GPData) -> tuple[ResidualFit, jax.Array]:
+    """The residual fit at one length-scale and its log evidence plus log prior. The Gram
+    matrix is ``a`` times the unit one (the noise is relative), so one Cholesky serves every
+    ``a`` and the MAP ``a`` is ``(y K^-1 y + PRIOR_COUNT) / (n + PRIOR_COUNT)``."""
+    posterior = condition(params, data)
+    count = jnp.sum(data.mask)
+    quadratic = data.y @ posterior.alpha
+    amplitude = (quadratic + PRIOR_COUNT) / (count + PRIOR_COUNT)
+    log_amplitude = jnp.log(amplitude)
+    log_det = 2.0 * jnp.sum(jnp.log(jnp.diag(posterior.chol))) + count * log_amplitude
+    log_prior = -0.5 * PRIOR_COUNT * (log_amplitude + 1.0 / amplitude)
+    score = -0.5 * quadratic / amplitude - 0.5 * log_det + log_prior
+    return ResidualFit(posterior, log_amplitude), score
+
+
 def fit(
     decoder: Callable[[jax.Array], Gaussian], x: jax.Array, y: jax.Array, mask: jax.Array
-) -> GPPosterior:
-    """The GP posterior of the scaled residuals of observations ``x`` [S, A], ``y`` [S]
-    where ``mask`` [S] is 1, under the decoder's predictive ``decoder(action) -> Gaussian``."""
+) -> ResidualFit:
+    """The GP fit of the scaled residuals of observations ``x`` [S, A], ``y`` [S] where
+    ``mask`` [S] is 1, under the decoder's predictive ``decoder(action) -> Gaussian``."""
     prior = jax.vmap(decoder)(x)
     scaled = (y - prior.mean) * jnp.exp(-prior.log_std) * mask
     data = GPData(x, scaled, mask)
@@ -50,14 +85,14 @@ def fit(
         jnp.log(jnp.asarray(LENGTHSCALES, jnp.float32))[:, None] * jnp.ones((1, dim)),
         jnp.full((len(LENGTHSCALES),), LOG_NOISE, jnp.float32),
     )
-    evidence = jax.vmap(lambda params: log_marginal_likelihood(params, data))(grid)
-    chosen = jax.tree.map(lambda leaf: leaf[jnp.argmax(evidence)], grid)
-    return condition(chosen, data)
+    fits, scores = jax.vmap(lambda params: _fit_amplitude(params, data))(grid)
+    return jax.tree.map(lambda leaf: leaf[jnp.argmax(scores)], fits)
 
 
-def corrected(residual: GPPosterior, prior: Gaussian, action: jax.Array) -> Gaussian:
+def corrected(residual: ResidualFit, prior: Gaussian, action: jax.Array) -> Gaussian:
     """The decoder's predictive ``prior`` at ``action`` [A], conditioned on the residuals:
     the latent (noise-free) posterior of the outcome there."""
-    mean, var = predict(residual, action[None])
+    mean, var = predict(residual.posterior, action[None])
     std = jnp.exp(prior.log_std)
-    return Gaussian(prior.mean + std * mean[0], prior.log_std + 0.5 * jnp.log(var[0]))
+    log_std = prior.log_std + 0.5 * (residual.log_amplitude + jnp.log(var[0]))
+    return Gaussian(prior.mean + std * mean[0], log_std)

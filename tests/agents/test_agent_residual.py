@@ -31,10 +31,23 @@ def test_it_interpolates_what_was_measured_and_keeps_the_decoder_elsewhere():
     at_data = jax.vmap(predictive)(jnp.asarray(x[:6]))
     np.testing.assert_allclose(at_data.mean, y[:6], atol=0.02)
     assert np.all(np.exp(at_data.log_std) < 0.05)
-    # Far from every observation the decoder's predictive comes back.
+    # Far from every observation the decoder's mean comes back, and its std scaled by the
+    # fitted amplitude: the residuals were larger than the decoder's 0.5 said.
     far = jnp.array([5.0, 5.0, 0.0])
     np.testing.assert_allclose(predictive(far).mean, decoder(far).mean, atol=1e-4)
-    np.testing.assert_allclose(predictive(far).log_std, decoder(far).log_std, atol=1e-4)
+    amplitude = float(jnp.exp(fit.log_amplitude))
+    assert amplitude > 1.5
+    np.testing.assert_allclose(
+        predictive(far).log_std, decoder(far).log_std + 0.5 * np.log(amplitude), atol=1e-4
+    )
+
+
+def test_residuals_smaller_than_the_decoder_says_shrink_its_std():
+    x = jnp.asarray(np.random.default_rng(1).uniform(size=(8, 2)), jnp.float32)
+    y = jax.vmap(decoder)(x).mean + 0.05 * jnp.sin(7.0 * x[:, 0])
+    fit = residual.fit(decoder, x, y, jnp.ones(8))
+    # (0 + PRIOR_COUNT) / (8 + PRIOR_COUNT) is the floor with residuals of zero.
+    assert float(jnp.exp(fit.log_amplitude)) < 0.3
 
 
 def test_with_nothing_remembered_the_predictive_is_the_decoders():

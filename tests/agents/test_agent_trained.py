@@ -252,12 +252,16 @@ def test_bandit_belief_tracks_successes(bandit_agent):
     assert mean[0] > mean[1] + 0.3
 
 
-def test_merged_proposals_equal_lone_ones(continuous_agent):
+@pytest.mark.parametrize("ascent", [False, True], ids=["search", "search+ascent"])
+def test_merged_proposals_equal_lone_ones(continuous_agent, ascent):
     """``propose_many`` (one vmapped search for every campaign's first item) returns what
     each campaign's own ``propose`` returns, batches and pending experiments included."""
     from agents.base import ProposalRequest
+    from agents.trained.varibased import REWARD_ASCENT_LEARNING_RATE
 
     agent = continuous_agent
+    if not ascent:
+        agent = type("Plain", (VariBAsEDAgent,), {"reward_ascent_steps": 0})(prior="fourier")
     space = DesignSpace.build(
         [{"name": f"x{i}", "type": "continuous", "low": 0.0, "high": 1.0} for i in range(2)]
     )
@@ -273,12 +277,15 @@ def test_merged_proposals_equal_lone_ones(continuous_agent):
             ProposalRequest(space, belief, pending, count, SMALL, jax.random.key(10 + c))
         )
     merged = agent.propose_many(requests)
+    # Merged, the GP solves of the best_found ascent run batched, alone on LAPACK
+    # (agents/cpu_linalg.py). Near the peak Adam's normalised steps turn their float32
+    # rounding into moves of a step or so, and a batch's second point searches after a
+    # fantasy at the first.
+    tolerance = 2 * REWARD_ASCENT_LEARNING_RATE if ascent else 1e-4
     for request, proposal in zip(requests, merged, strict=True):
         alone = agent.propose(*request)
         assert proposal.points.shape == (request.count, 2)
-        # Merged, the best_found ascent's GP solves run batched, alone on LAPACK
-        # (agents/cpu_linalg.py); their float32 rounding moves its Adam steps a little.
-        np.testing.assert_allclose(proposal.points, alone.points, atol=2e-3)
+        np.testing.assert_allclose(proposal.points, alone.points, atol=tolerance)
 
 
 def test_pending_experiments_are_fantasised_in_one_scan_as_one_by_one(continuous_agent):
