@@ -42,10 +42,11 @@ LOG_NOISE = math.log(1e-3)  # variance of the scaled residuals: the tasks are no
 
 
 # Against a fixed amplitude of 1 (validation seeds 4242 and 1000003, 128 tasks per cell,
-# paired 99% BCa intervals): in cumulative mode the mean cumulative regret fell in 10 of 12
+# paired 99% BCa intervals): in cumulative mode the mean cumulative regret fell in 9 of 12
 # cells (fourier D=2 9.18 to 8.47 significantly; gp D=1 6.58 to 6.00 and 6.56 to 6.18), the
-# two rises within their intervals; in best_found mode the median simple regret at T = 10
-# fell in 9 of 12 cells (1-D by 1.4-2.2x) and the cumulative regret significantly in four.
+# three rises (gp D=2 and D=4) within their intervals; in best_found mode the median simple
+# regret at T = 10 fell in 10 of 12 cells (1-D by 1.4-2.3x) and the cumulative regret
+# significantly in four.
 # One cell got worse: the final simple regret of gp D=2 in cumulative mode on one seed
 # (0.37 to 0.47). Flooring the amplitude at 1 lost most of the gain (fourier D=2 back to
 # 9.15), so a decoder that proved more accurate than its std said is believed.
