@@ -63,6 +63,7 @@ from agents.training.tasks import (
 
 CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
 REWARD_ASCENT_LEARNING_RATE = 0.01  # frame units per step; the frame is the unit cube
+REWARD_ASCENT_RAW_SAMPLES = 256  # uniform points scored for the ascent's extra starts
 
 
 def checkpoint_paths(name: str, directory: Path = CHECKPOINTS) -> tuple[Path, Path]:
@@ -148,6 +149,8 @@ class _Trained(Agent):
     conditioned_planning: ClassVar[bool] = False
     # Adam steps of ``BeliefPlanning.ascend_reward`` after a box search in best_found mode.
     reward_ascent_steps: ClassVar[int] = 0
+    # Uniform points that also start that ascent (the best of REWARD_ASCENT_RAW_SAMPLES).
+    reward_ascent_starts: ClassVar[int] = 0
 
     def __init__(self, directory: Path = CHECKPOINTS, prior: str | None = None):
         weights, card_path = checkpoint_paths(self.checkpoint, Path(directory))
@@ -303,7 +306,8 @@ class _Trained(Agent):
         """The search of the campaign's reward mode. In cumulative mode the planner imagines
         with the predictive conditioned on what was measured (``conditioned_planning``). In
         best_found mode it imagines with the decoder alone, and the pick then climbs the
-        expected improvement (``reward_ascent_steps``); in cumulative mode that reward is the
+        expected improvement (``reward_ascent_steps``), beside ``reward_ascent_starts``
+        uniform starts that may win over it; in cumulative mode that reward is the
         predictive mean, and climbing it would undo the planner's exploration."""
         conditioned = self.conditioned_planning and not best_found
         model = self.planning.conditioned_model if conditioned else self.planning.model
@@ -314,7 +318,14 @@ class _Trained(Agent):
         if not best_found or self.family.action_kind != "box" or not self.reward_ascent_steps:
             return action
         return self.planning.ascend_reward(
-            self.params, hyper, action, self.reward_ascent_steps, REWARD_ASCENT_LEARNING_RATE
+            self.params,
+            jax.random.fold_in(key, 1),  # the search keeps ``key``
+            hyper,
+            action,
+            self.reward_ascent_steps,
+            REWARD_ASCENT_LEARNING_RATE,
+            self.reward_ascent_starts,
+            REWARD_ASCENT_RAW_SAMPLES,
         )
 
     @functools.partial(jax.jit, static_argnums=(0, 1, 2))
@@ -487,6 +498,17 @@ class VariBAsEDAgent(_Trained):
     # and D=2 of seed 1000003 and in no cell rising significantly. Also starting from the
     # incumbent (best of two ends) raised the T = 10 median at gp D=2 to 0.53 (seed 4242).
     reward_ascent_steps = 30
+    # best_found mode's reward sums to the best value found by the horizon. Against the pick
+    # alone (seeds 4242 and 1000003, 128 tasks per cell, paired 99% BCa intervals), 8 uniform
+    # starts lowered the mean final simple regret (T = 20) in 11 of 12 cells, significantly
+    # in fourier D=1 (0.045 to 1.3e-5), gp D=1 (0.018 to 3.0e-5) and fourier D=4 (0.34 to
+    # 0.29) on both seeds; the rise (gp D=2, 0.27 to 0.29) is within its interval. They cost
+    # the middle of the campaign at D <= 2: the median simple regret at T = 10 rose 2-7x in
+    # 1-D (fourier D=1 0.00036 to 0.00099) and by 0.003-0.03 at D=2, and the cumulative
+    # regret rose significantly in those 8 cells; at D=4 both fell (gp D=4: T = 10 median
+    # 1.84 to 1.74, cumulative 60.3 to 52.0). Starting from the search's 8 best atoms instead
+    # lowered the final simple regret less (fourier D=1: 0.0022 and 0.00015).
+    reward_ascent_starts = 8
     # Against imagining with the decoder alone, in cumulative mode (seeds 4242 and 1000003,
     # 128 tasks per cell, paired 99% BCa intervals): mean cumulative regret lower in fourier
     # D=2 and 4 and gp D=2 and 4 on both seeds (by 0.9-3.5), ties at D=1. In best_found mode

@@ -212,11 +212,23 @@ class BeliefPlanning:
             return jax.random.bernoulli(key, jax.nn.sigmoid(dist.mean)).astype(jnp.float32)
         return dist.mean + jnp.exp(dist.log_std) * jax.random.normal(key)
 
-    def ascend_reward(self, params, state: HyperState, action, steps: int, learning_rate: float):
-        """``action`` [A] moved by ``steps`` Adam steps up the immediate expected reward (of
-        ``corrected_outcome``) inside the unit cube of the live dims; the start is kept
-        unless the end scores higher. The planner picks among a few dozen sampled atoms; this
-        settles the pick on the peak of the acquisition it came from."""
+    def ascend_reward(
+        self,
+        params,
+        key,
+        state: HyperState,
+        action,
+        steps: int,
+        learning_rate: float,
+        starts: int = 0,
+        raw_samples: int = 256,
+    ):
+        """The best point, by the immediate expected reward of ``corrected_outcome``, among
+        ``action`` [A], the ``starts`` best of ``raw_samples`` uniform points of the live
+        cube (drawn with ``key``), and the ends of ``steps`` Adam steps up that reward from
+        each of them, inside the cube. The planner picks among a few dozen sampled atoms:
+        the ascent settles the pick on the peak of the acquisition it came from, and the
+        uniform starts reach the peaks that no atom was near."""
         mask = state.features.mask
         predictive = self.corrected_outcome(params, state)
 
@@ -230,9 +242,16 @@ class BeliefPlanning:
             updates, opt_state = optimizer.update(-jax.grad(reward)(a) * mask, opt_state, a)
             return (jnp.clip(optax.apply_updates(a, updates), 0.0, 1.0) * mask, opt_state), None
 
-        start = (action, optimizer.init(action))
-        end = jax.lax.scan(step, start, None, length=steps)[0][0]
-        return jnp.where(reward(end) > reward(action), end, action)
+        def ascend(a):
+            return jax.lax.scan(step, (a, optimizer.init(a)), None, length=steps)[0][0]
+
+        points = action[None]
+        if starts:
+            uniform = jax.random.uniform(key, (raw_samples, action.shape[-1])) * mask
+            best = jax.lax.top_k(jax.vmap(reward)(uniform), starts)[1]
+            points = jnp.concatenate([points, uniform[best]])
+        candidates = jnp.concatenate([points, jax.vmap(ascend)(points)])
+        return candidates[jnp.argmax(jax.vmap(reward)(candidates))]
 
     # --- planner callbacks ---------------------------------------------------------------
     def policy(self, params, state: HyperState):

@@ -167,9 +167,25 @@ def test_a_best_found_pick_climbs_the_expected_improvement_and_a_cumulative_pick
             climbed += not np.array_equal(point, picked)
 
     start = jnp.array([0.3, 0.6, 0.0, 0.0])
-    end = agent.planning.ascend_reward(agent.params, hyper, start, 30, 0.01)
+    end = agent.planning.ascend_reward(agent.params, None, hyper, start, 30, 0.01)
     np.testing.assert_array_equal(end[2:], 0.0)
     assert climbed > 0 and not np.array_equal(end, start)
+
+    # Uniform starts join the pick's: the best end is never worse than the pick's own, and
+    # for some draws of them it is better.
+    def score(action):
+        dist = agent.planning.corrected_outcome(agent.params, hyper)(action)
+        return float(agent.planning.expected_reward(dist, hyper.features))
+
+    improved = 0
+    for seed in range(4):
+        wider = agent.planning.ascend_reward(
+            agent.params, jax.random.key(seed), hyper, start, 30, 0.01, starts=4
+        )
+        np.testing.assert_array_equal(wider[2:], 0.0)
+        assert score(wider) >= score(end) - 1e-6
+        improved += score(wider) > score(end) + 1e-6
+    assert improved > 0
 
 
 def test_the_planner_imagines_with_the_predictive_conditioned_on_what_was_measured(
