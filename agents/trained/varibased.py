@@ -63,7 +63,7 @@ from agents.training.tasks import (
 
 CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
 REWARD_ASCENT_LEARNING_RATE = 0.01  # frame units per step; the frame is the unit cube
-REWARD_ASCENT_RAW_SAMPLES = 256  # uniform points scored for the ascent's extra starts
+REWARD_ASCENT_RAW_SAMPLES = 128  # uniform points scored for the ascent's extra starts
 
 
 def checkpoint_paths(name: str, directory: Path = CHECKPOINTS) -> tuple[Path, Path]:
@@ -499,16 +499,19 @@ class VariBAsEDAgent(_Trained):
     # incumbent (best of two ends) raised the T = 10 median at gp D=2 to 0.53 (seed 4242).
     reward_ascent_steps = 30
     # best_found mode's reward sums to the best value found by the horizon. Against the pick
-    # alone (seeds 4242 and 1000003, 128 tasks per cell, paired 99% BCa intervals), 8 uniform
-    # starts lowered the mean final simple regret (T = 20) in 11 of 12 cells, significantly
-    # in fourier D=1 (0.045 to 1.3e-5), gp D=1 (0.018 to 3.0e-5) and fourier D=4 (0.34 to
-    # 0.29) on both seeds; the rise (gp D=2, 0.27 to 0.29) is within its interval. They cost
-    # the middle of the campaign at D <= 2: the median simple regret at T = 10 rose 2-7x in
-    # 1-D (fourier D=1 0.00036 to 0.00099) and by 0.003-0.03 at D=2, and the cumulative
-    # regret rose significantly in those 8 cells; at D=4 both fell (gp D=4: T = 10 median
-    # 1.84 to 1.74, cumulative 60.3 to 52.0). Starting from the search's 8 best atoms instead
-    # lowered the final simple regret less (fourier D=1: 0.0022 and 0.00015).
-    reward_ascent_starts = 8
+    # alone (seeds 4242 and 1000003, 128 tasks per cell, paired 99% BCa intervals), 4 starts
+    # (the best of REWARD_ASCENT_RAW_SAMPLES) lowered the mean final simple regret (T = 20)
+    # in all 12 cells, significantly in 8: fourier D=1 (0.045 to 1.7e-5), gp D=1 (0.018 to
+    # 1.6e-5) and fourier D=4 (0.34 to 0.29) on both seeds, gp D=2 (0.36 to 0.23) and gp D=4
+    # (1.34 to 1.15) on one. They cost the middle of the campaign at D <= 2: the median
+    # simple regret at T = 10 rose 2-6x in 1-D and at fourier D=2 from 0.14 to 0.20, and the
+    # cumulative regret rose significantly in those 8 cells; at D=4 both fell in every cell
+    # (gp D=4: T = 10 median 1.84 to 1.72). 8 starts of 256 tied with these on the final
+    # regret in 11 cells (and were higher in gp D=2 of one seed) at 1.7x their cost: 2.4 ms
+    # a proposal against 1.4 ms, and 1.0 ms without starts (a 2-D campaign).
+    # Starting from the search's 8 best atoms instead lowered the final simple regret less
+    # (fourier D=1: 0.0022 and 0.00015).
+    reward_ascent_starts = 4
     # Against imagining with the decoder alone, in cumulative mode (seeds 4242 and 1000003,
     # 128 tasks per cell, paired 99% BCa intervals): mean cumulative regret lower in fourier
     # D=2 and 4 and gp D=2 and 4 on both seeds (by 0.9-3.5), ties at D=1. In best_found mode
