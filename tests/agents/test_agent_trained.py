@@ -98,7 +98,9 @@ def test_a_request_without_a_budget_plans_with_the_model_cards(continuous_agent)
     card = PlanningBudget(**agent.card["planner_default"])
     other = PlanningBudget(particles=2 * card.particles, depth=card.depth + 1)
     space = DesignSpace.build([{"name": "x", "type": "continuous", "low": 0.0, "high": 1.0}])
-    belief = agent.init_belief(space, seed=0)
+    # In cumulative mode the proposal is the search's own pick; in best_found mode the
+    # ascent's uniform starts can reach the same peak whatever the search picked.
+    belief = agent.init_belief(space, seed=0, reward="cumulative")
 
     def points(budget):
         return agent.propose(space, belief, np.zeros((0, 1)), 3, budget, jax.random.key(5)).points
