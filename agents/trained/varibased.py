@@ -14,8 +14,9 @@ bandit's binary outcomes) takes outcomes in its prior's units instead, and ``upd
 one compiled sequence-model step. ``propose`` fantasises pending
 experiments and earlier batch items with outcomes sampled from the agent's own predictive,
 then plans with belief-SMC; the root estimate's most probable atom is proposed in a box
-(in best_found mode after a short ascent of its expected improvement), its arm with the
-most mass among arms. Over a pool the atoms are unused candidates drawn by
+(after a short ascent of the reward mode's acquisition: the expected improvement in
+best_found mode, an upper confidence bound in cumulative mode), its arm with the most mass
+among arms. Over a pool the atoms are unused candidates drawn by
 the policy density (repeats within one imagined path are allowed). ``varibased`` draws a
 tenth of its prior atoms uniformly from the design space instead (``uniform_share``).
 """
@@ -24,6 +25,7 @@ from __future__ import annotations
 
 import functools
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
@@ -151,6 +153,9 @@ class _Trained(Agent):
     reward_ascent_steps: ClassVar[int] = 0
     # Uniform points that also start that ascent (the best of REWARD_ASCENT_RAW_SAMPLES).
     reward_ascent_starts: ClassVar[int] = 0
+    # The cumulative-mode ascent's first bonus per predictive std (``_exploration``); 0: no
+    # ascent in cumulative mode.
+    exploration_bonus: ClassVar[float] = 0.0
 
     def __init__(self, directory: Path = CHECKPOINTS, prior: str | None = None):
         weights, card_path = checkpoint_paths(self.checkpoint, Path(directory))
@@ -303,19 +308,27 @@ class _Trained(Agent):
 
     # The searches read ``self.params`` inside the trace (``self`` is static): constants too.
     def _box_action(self, config: SMCConfig, best_found: bool, key, hyper):
-        """The search of the campaign's reward mode. In cumulative mode the planner imagines
-        with the predictive conditioned on what was measured (``conditioned_planning``). In
-        best_found mode it imagines with the decoder alone, and the pick then climbs the
-        expected improvement (``reward_ascent_steps``), beside ``reward_ascent_starts``
-        uniform starts that may win over it; in cumulative mode that reward is the
-        predictive mean, and climbing it would undo the planner's exploration."""
+        """The search of the campaign's reward mode, then an ascent of its acquisition
+        (``reward_ascent_steps``) from the pick and ``reward_ascent_starts`` uniform starts
+        that may win over it. In best_found mode the planner imagines with the decoder alone
+        and the acquisition is the expected improvement. In cumulative mode the planner
+        imagines with the predictive conditioned on what was measured
+        (``conditioned_planning``) and the acquisition is an upper confidence bound whose
+        bonus falls to zero at the last experiment (``exploration_bonus``); with no bonus
+        the ascent would climb the predictive mean and undo the planner's exploration."""
         conditioned = self.conditioned_planning and not best_found
         model = self.planning.conditioned_model if conditioned else self.planning.model
         out = run_smc(self.params, key, hyper, model=model, config=config)
         action = self.planning.action_vector(
             self.planning.decision(out.root_actions, out.root_probs)
         )
-        if not best_found or self.family.action_kind != "box" or not self.reward_ascent_steps:
+        if self.family.action_kind != "box" or not self.reward_ascent_steps:
+            return action
+        if best_found:
+            exploration = 0.0
+        elif self.exploration_bonus:
+            exploration = self._exploration(hyper.features.t)
+        else:
             return action
         return self.planning.ascend_reward(
             self.params,
@@ -326,7 +339,16 @@ class _Trained(Agent):
             REWARD_ASCENT_LEARNING_RATE,
             self.reward_ascent_starts,
             REWARD_ASCENT_RAW_SAMPLES,
+            exploration,
         )
+
+    def _exploration(self, t: jax.Array) -> jax.Array:
+        """The cumulative-mode bonus per predictive std before experiment ``t + 1``:
+        ``exploration_bonus`` at the first, falling linearly to zero at the last of the
+        trained horizon, where only the outcome itself is worth anything."""
+        horizon = self.family.horizon
+        remaining = jnp.maximum(horizon - 1 - t, 0) / (horizon - 1)
+        return self.exploration_bonus * remaining
 
     @functools.partial(jax.jit, static_argnums=(0, 1, 2))
     def _plan_box(self, config: SMCConfig, best_found: bool, key, hyper):
@@ -512,6 +534,17 @@ class VariBAsEDAgent(_Trained):
     # Starting from the search's 8 best atoms instead lowered the final simple regret less
     # (fourier D=1: 0.0022 and 0.00015).
     reward_ascent_starts = 4
+    # GP-UCB's bonus (sqrt 2, beta = 2) at the first experiment. Against no cumulative-mode
+    # ascent (seeds 4242 and 1000003, 128 tasks per cell, paired 99% BCa intervals) the mean
+    # cumulative regret fell at D = 4 on both seeds, significantly in fourier D=4 (14.05 to
+    # 12.52, 13.81 to 11.71) and gp D=4 (49.5 to 44.8) on one, and in gp D=1 within the
+    # intervals (6.00 to 5.30, 6.18 to 5.18); the other cells tied (fourier D=1: 6.85 to
+    # 7.02, 6.67 to 6.71). The final simple regret fell at D=4 (fourier: 0.49 to 0.29). A bonus
+    # held at sqrt 2 raised the 1-D regret (fourier: 7.90), one of sqrt(2 log(T - t))
+    # raised every cell (fourier D=1: 9.02); one falling as the square root of the remaining
+    # share tied with the linear fall, and a first bonus of 1 or 2 did no better. Without
+    # the uniform starts (the pick's ascent alone) fourier D=4 fell less (12.84).
+    exploration_bonus = math.sqrt(2.0)
     # Against imagining with the decoder alone, in cumulative mode (seeds 4242 and 1000003,
     # 128 tasks per cell, paired 99% BCa intervals): mean cumulative regret lower in fourier
     # D=2 and 4 and gp D=2 and 4 on both seeds (by 0.9-3.5), ties at D=1. In best_found mode

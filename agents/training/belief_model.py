@@ -222,18 +222,21 @@ class BeliefPlanning:
         learning_rate: float,
         starts: int = 0,
         raw_samples: int = 256,
+        exploration: jax.Array | float = 0.0,
     ):
-        """The best point, by the immediate expected reward of ``corrected_outcome``, among
-        ``action`` [A], the ``starts`` best of ``raw_samples`` uniform points of the live
-        cube (drawn with ``key``), and the ends of ``steps`` Adam steps up that reward from
-        each of them, inside the cube. The planner picks among a few dozen sampled atoms:
-        the ascent settles the pick on the peak of the acquisition it came from, and the
-        uniform starts reach the peaks that no atom was near."""
+        """The best point, by the immediate expected reward of ``corrected_outcome`` plus
+        ``exploration`` times its std (an upper confidence bound), among ``action`` [A], the
+        ``starts`` best of ``raw_samples`` uniform points of the live cube (drawn with
+        ``key``), and the ends of ``steps`` Adam steps up that score from each of them,
+        inside the cube. The planner picks among a few dozen sampled atoms: the ascent
+        settles the pick on the peak of the acquisition it came from, and the uniform starts
+        reach the peaks that no atom was near."""
         mask = state.features.mask
         predictive = self.corrected_outcome(params, state)
 
         def reward(a):
-            return self.expected_reward(predictive(a), state.features)
+            dist = predictive(a)
+            return self.expected_reward(dist, state.features) + exploration * jnp.exp(dist.log_std)
 
         optimizer = optax.adam(learning_rate)
 

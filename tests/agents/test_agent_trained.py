@@ -38,6 +38,13 @@ def continuous_agent():
 
 
 @pytest.fixture(scope="module")
+def searching_agent():
+    """The shipped agent without the ascent after its search: it proposes the search's pick."""
+    _require("varibased")
+    return type("SearchOnly", (VariBAsEDAgent,), {"reward_ascent_steps": 0})(prior="fourier")
+
+
+@pytest.fixture(scope="module")
 def bandit_agent():
     _require("varibased-bandit")
     return VariBAsEDBanditAgent()
@@ -93,13 +100,13 @@ def test_continuous_ood_score_is_the_calibrated_surprise_of_its_recent_observati
     assert_ring_score_matches_trace(continuous_agent, space, raw_ring=True)
 
 
-def test_a_request_without_a_budget_plans_with_the_model_cards(continuous_agent):
-    agent = continuous_agent
+def test_a_request_without_a_budget_plans_with_the_model_cards(searching_agent):
+    # Without the ascent: its uniform starts can reach the same peak whatever the search
+    # picked.
+    agent = searching_agent
     card = PlanningBudget(**agent.card["planner_default"])
     other = PlanningBudget(particles=2 * card.particles, depth=card.depth + 1)
     space = DesignSpace.build([{"name": "x", "type": "continuous", "low": 0.0, "high": 1.0}])
-    # In cumulative mode the proposal is the search's own pick; in best_found mode the
-    # ascent's uniform starts can reach the same peak whatever the search picked.
     belief = agent.init_belief(space, seed=0, reward="cumulative")
 
     def points(budget):
@@ -133,61 +140,70 @@ def test_batches_with_pending_experiments_and_pools(continuous_agent):
         agent.propose(pool, belief, np.zeros((0, 2)), 11, SMALL, jax.random.key(1), excluded)
 
 
-def test_a_best_found_pick_climbs_the_expected_improvement_and_a_cumulative_pick_stays(
-    continuous_agent,
-):
-    """After a box search in best_found mode the pick ascends the expected improvement of
-    the predictive conditioned on the remembered observations (never lower, inside the
-    cube, padded coordinates zero); in cumulative mode it is the planner's own pick, as an
-    agent without the ascent proposes."""
+def _acquisition(agent, space, hyper, point, bonus=0.0) -> float:
+    """The reward mode's immediate expected reward plus ``bonus`` stds at a frame point, on
+    the predictive conditioned on the remembered observations."""
+    action = jnp.asarray(agent.action_vector(space, np.asarray(point)[: space.frame_dim]))
+    dist = agent.planning.corrected_outcome(agent.params, hyper)(action)
+    reward = agent.planning.expected_reward(dist, hyper.features)
+    return float(reward + bonus * jnp.exp(dist.log_std))
+
+
+def test_a_pick_climbs_the_acquisition_of_its_reward_mode(continuous_agent, searching_agent):
+    """After a box search the pick ascends the expected improvement in best_found mode and
+    the mean plus ``_exploration(t)`` stds in cumulative mode, of the predictive conditioned
+    on the remembered observations: never lower than the search's own pick, inside the cube,
+    padded coordinates zero."""
     agent = continuous_agent
-    plain = type("Plain", (VariBAsEDAgent,), {"reward_ascent_steps": 0})(prior="fourier")
     space = DesignSpace.build(
         [{"name": f"x{i}", "type": "continuous", "low": 0.0, "high": 1.0} for i in range(2)]
     )
     rng = np.random.default_rng(3)
-    climbed = 0
     for mode in ("cumulative", "best_found"):
         belief = agent.init_belief(space, 0, mode)
         for x in rng.uniform(size=(4, 2)):
             belief = agent.update(space, belief, x, float(np.sin(6 * x).sum()))
         hyper = agent._hyper(belief)
-
-        def reward(point, hyper=hyper):
-            action = jnp.asarray(agent.action_vector(space, point))
-            dist = agent.planning.corrected_outcome(agent.params, hyper)(action)
-            return float(agent.planning.expected_reward(dist, hyper.features))
-
+        bonus = float(agent._exploration(hyper.features.t)) if mode == "cumulative" else 0.0
+        climbed = 0
         for seed in range(3):
             key = jax.random.key(seed)
             point = agent.propose(space, belief, np.zeros((0, 2)), 1, SMALL, key).points[0]
-            picked = plain.propose(space, belief, np.zeros((0, 2)), 1, SMALL, key).points[0]
-            if mode == "cumulative":
-                np.testing.assert_array_equal(point, picked)
-                continue
-            assert reward(point) >= reward(picked) and np.all((point >= 0) & (point <= 1))
+            picked = searching_agent.propose(space, belief, np.zeros((0, 2)), 1, SMALL, key)
+            picked = picked.points[0]
+            assert np.all((point >= 0) & (point <= 1))
+            assert _acquisition(agent, space, hyper, point, bonus) >= _acquisition(
+                agent, space, hyper, picked, bonus
+            )
             climbed += not np.array_equal(point, picked)
+        assert climbed > 0, mode
 
     start = jnp.array([0.3, 0.6, 0.0, 0.0])
     end = agent.planning.ascend_reward(agent.params, None, hyper, start, 30, 0.01)
     np.testing.assert_array_equal(end[2:], 0.0)
-    assert climbed > 0 and not np.array_equal(end, start)
+    assert not np.array_equal(end, start)
 
     # Uniform starts join the pick's: the best end is never worse than the pick's own, and
     # for some draws of them it is better.
-    def score(action):
-        dist = agent.planning.corrected_outcome(agent.params, hyper)(action)
-        return float(agent.planning.expected_reward(dist, hyper.features))
-
     improved = 0
     for seed in range(4):
         wider = agent.planning.ascend_reward(
             agent.params, jax.random.key(seed), hyper, start, 30, 0.01, starts=4
         )
         np.testing.assert_array_equal(wider[2:], 0.0)
-        assert score(wider) >= score(end) - 1e-6
-        improved += score(wider) > score(end) + 1e-6
+        gain = _acquisition(agent, space, hyper, wider) - _acquisition(agent, space, hyper, end)
+        assert gain >= -1e-6
+        improved += gain > 1e-6
     assert improved > 0
+
+
+def test_the_cumulative_bonus_falls_to_zero_at_the_last_experiment(continuous_agent):
+    agent = continuous_agent
+    horizon = agent.family.horizon
+    bonus = [float(agent._exploration(jnp.asarray(t))) for t in range(horizon + 1)]
+    assert bonus[0] == pytest.approx(agent.exploration_bonus)
+    assert all(a > b for a, b in zip(bonus[: horizon - 1], bonus[1:horizon], strict=True))
+    assert bonus[horizon - 1] == bonus[horizon] == 0.0
 
 
 def test_the_planner_imagines_with_the_predictive_conditioned_on_what_was_measured(
@@ -270,23 +286,23 @@ def test_bandit_belief_tracks_successes(bandit_agent):
     assert mean[0] > mean[1] + 0.3
 
 
-@pytest.mark.parametrize("ascent", [False, True], ids=["search", "search+ascent"])
-def test_merged_proposals_equal_lone_ones(continuous_agent, ascent):
+@pytest.mark.parametrize("ascent", ["none", "best_found", "cumulative"])
+def test_merged_proposals_equal_lone_ones(continuous_agent, searching_agent, ascent):
     """``propose_many`` (one vmapped search for every campaign's first item) returns what
-    each campaign's own ``propose`` returns, batches and pending experiments included."""
+    each campaign's own ``propose`` returns, batches and pending experiments included, with
+    or without the ascent of either reward mode."""
     from agents.base import ProposalRequest
     from agents.trained.varibased import REWARD_ASCENT_LEARNING_RATE
 
-    agent = continuous_agent
-    if not ascent:
-        agent = type("Plain", (VariBAsEDAgent,), {"reward_ascent_steps": 0})(prior="fourier")
+    agent = searching_agent if ascent == "none" else continuous_agent
+    reward = "cumulative" if ascent == "cumulative" else "best_found"
     space = DesignSpace.build(
         [{"name": f"x{i}", "type": "continuous", "low": 0.0, "high": 1.0} for i in range(2)]
     )
     rng = np.random.default_rng(0)
     requests = []
     for c in range(3):
-        belief = agent.init_belief(space, seed=c)
+        belief = agent.init_belief(space, seed=c, reward=reward)
         for _ in range(c + 1):
             belief = agent.update(space, belief, rng.uniform(size=2), float(rng.normal()))
         pending = rng.uniform(size=(1, 2)) if c == 1 else np.zeros((0, 2))
@@ -295,11 +311,11 @@ def test_merged_proposals_equal_lone_ones(continuous_agent, ascent):
             ProposalRequest(space, belief, pending, count, SMALL, jax.random.key(10 + c))
         )
     merged = agent.propose_many(requests)
-    # Merged, the GP solves of the best_found ascent run batched, alone on LAPACK
+    # Merged, the GP solves of the ascent run batched, alone on LAPACK
     # (agents/cpu_linalg.py). Near the peak Adam's normalised steps turn their float32
     # rounding into moves of a step or so, and a batch's second point searches after a
     # fantasy at the first.
-    tolerance = 2 * REWARD_ASCENT_LEARNING_RATE if ascent else 1e-4
+    tolerance = 1e-4 if ascent == "none" else 2 * REWARD_ASCENT_LEARNING_RATE
     for request, proposal in zip(requests, merged, strict=True):
         alone = agent.propose(*request)
         assert proposal.points.shape == (request.count, 2)
