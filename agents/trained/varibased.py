@@ -535,15 +535,16 @@ class VariBAsEDAgent(_Trained):
     # (fourier D=1: 0.0022 and 0.00015).
     reward_ascent_starts = 4
     # GP-UCB's bonus (sqrt 2, beta = 2) at the first experiment. Against no cumulative-mode
-    # ascent (seeds 4242 and 1000003, 128 tasks per cell, paired 99% BCa intervals) the mean
-    # cumulative regret fell at D = 4 on both seeds, significantly in fourier D=4 (14.05 to
-    # 12.52, 13.81 to 11.71) and gp D=4 (49.5 to 44.8) on one, and in gp D=1 within the
-    # intervals (6.00 to 5.30, 6.18 to 5.18); the other cells tied (fourier D=1: 6.85 to
-    # 7.02, 6.67 to 6.71). The final simple regret fell at D=4 (fourier: 0.49 to 0.29). A bonus
-    # held at sqrt 2 raised the 1-D regret (fourier: 7.90), one of sqrt(2 log(T - t))
-    # raised every cell (fourier D=1: 9.02); one falling as the square root of the remaining
-    # share tied with the linear fall, and a first bonus of 1 or 2 did no better. Without
-    # the uniform starts (the pick's ascent alone) fourier D=4 fell less (12.84).
+    # ascent (validated at 1.414; seeds 4242 and 1000003, 128 tasks per cell, paired 99% BCa
+    # intervals) the mean cumulative regret fell at D = 4 on both seeds, significantly in
+    # fourier D=4 (14.05 to 12.52, 13.81 to 11.71) and gp D=4 (49.5 to 44.8) on one, and in
+    # gp D=1 within the intervals (6.00 to 5.30, 6.18 to 5.18); the other cells tied
+    # (fourier D=1: 6.85 to 7.02, 6.67 to 6.71). The final simple regret fell at D = 4
+    # (fourier: 0.49 to 0.29). A bonus held at sqrt 2 raised the 1-D regret (fourier: 7.90),
+    # one of sqrt(2 log(T - t)) raised every cell (fourier D=1: 9.02); one falling as the
+    # square root of the remaining share tied with the linear fall, and a first bonus of 1
+    # or 2 did no better. Without the uniform starts (the pick's ascent alone) fourier D=4
+    # fell less (12.84); 8 starts tied with 4 in the D = 2 and 4 cells of both seeds.
     exploration_bonus = math.sqrt(2.0)
     # Against imagining with the decoder alone, in cumulative mode (seeds 4242 and 1000003,
     # 128 tasks per cell, paired 99% BCa intervals): mean cumulative regret lower in fourier
