@@ -15,6 +15,9 @@ each length-scale ``a`` is the MAP estimate in closed form under the prior densi
 ``a^(-PRIOR_COUNT / 2) exp(-PRIOR_COUNT / (2 a))`` (inverse-gamma in shape, mode 1, worth
 ``PRIOR_COUNT`` residuals), and the pair with the higher score is kept. With
 nothing observed ``a`` is 1 and the corrected predictive is the decoder's own.
+
+The hosted agents condition two decoders this way, the one that reads the memory and the
+one that answers from the latent alone, and plan with the ``mixture`` of the two.
 """
 
 from __future__ import annotations
@@ -97,3 +100,31 @@ def corrected(residual: ResidualFit, prior: Gaussian, action: jax.Array) -> Gaus
     std = jnp.exp(prior.log_std)
     log_std = prior.log_std + 0.5 * (residual.log_amplitude + jnp.log(var[0]))
     return Gaussian(prior.mean + std * mean[0], log_std)
+
+
+def mixture(components: Gaussian) -> Gaussian:
+    """The moment-matched equal mixture of Gaussians stacked on the leading axis [K].
+
+    ``BeliefPlanning.corrected_outcome`` mixes two residual fits. Over the decoder as it
+    reads the memory the residuals are in-sample (the decoder attended to the very points),
+    so their amplitude says little about the decoder's error away from them; over the
+    decoder from the latent alone they are honest, but that decoder was trained to be
+    read beside the memory and its mean is rougher. Neither predictive was calibrated: on
+    validation campaigns (seed 4242, cumulative mode, after 10 experiments) the truth's
+    z-score far from the data had an RMS of 2.9 (fourier D=1) and 1.6-1.9 (gp D=1, fourier
+    D=2, gp D=4) under the first. The mixture keeps both means and adds their
+    disagreement to the variance, so where the two priors differ the planner looks.
+
+    Against the first alone (seeds 4242 and 1000003, 128 tasks per cell, paired 99% BCa
+    intervals): in best_found mode the median simple regret at T = 10 of 1-D campaigns
+    fell 6-18x (fourier 0.0015 to 0.00008, gp 0.00031 to 0.00002) and the mean cumulative
+    regret fell in 10 of 12 cells (by 3.2-3.8 in 1-D, significantly in 6); in cumulative
+    mode the mean cumulative regret fell in 7 of the 8 cells with D >= 2 (gp D=4: 45.8 to
+    43.2 and 44.9 to 42.3; fourier D=4 12.4 to 11.4 significantly) and rose in 1-D
+    (fourier 6.7 to 7.2 and 7.0 to 7.8; gp 4.9 to 6.1 significantly, 5.3 to 4.9). The mean
+    final simple regret of 1-D campaigns rose in both modes (best_found: 0 to 0.006-0.014,
+    significantly in all four), the price of a less wasteful search there. The latent
+    decoder's fit alone lost more of the 1-D final regret (gp, cumulative: 0.08 to 0.21)."""
+    mean = jnp.mean(components.mean, axis=0)
+    second = jnp.mean(components.mean**2 + jnp.exp(2.0 * components.log_std), axis=0)
+    return Gaussian(mean, 0.5 * jnp.log(jnp.maximum(second - mean**2, 1e-12)))

@@ -35,6 +35,11 @@ class Memory(NamedTuple):
         """[slots] bool: slots holding an observation."""
         return jnp.arange(self.outcomes.shape[-1]) < self.count
 
+    def forgotten(self) -> Memory:
+        """The same slots with nothing valid: attention over it reads zero, so a decoder
+        given it answers from the latent alone."""
+        return self._replace(count=jnp.zeros_like(self.count))
+
 
 def empty_memory(slots: int, action_dim: int) -> Memory:
     return Memory(

@@ -178,8 +178,11 @@ class BeliefPlanning:
 
     # --- predictive --------------------------------------------------------------------
     def outcome(self, params, latent, state: HyperState, action_vec) -> Gaussian:
+        return self._decode(params, latent, state, action_vec, state.carry.memory)
+
+    def _decode(self, params, latent, state: HyperState, action_vec, memory) -> Gaussian:
         return self.net.apply(
-            params, latent, self.features(state), action_vec, state.carry.memory, method="outcome"
+            params, latent, self.features(state), action_vec, memory, method="outcome"
         )
 
     def corrected_outcome(
@@ -187,19 +190,30 @@ class BeliefPlanning:
     ) -> Callable[[jax.Array], Gaussian]:
         """The predictive at ``latent`` (the belief's mean by default), conditioned by
         ``agents.belief.residual`` on the observations the carry's memory holds (the
-        decoder's own without a memory)."""
+        decoder's own without a memory): the equal mixture of two residual GPs, one over
+        the decoder as it reads the memory and one over the decoder from the latent alone
+        (``residual.mixture`` says why both)."""
         latent = state.belief.mean if latent is None else latent
-
-        def decoder(action_vec):
-            return self.outcome(params, latent, state, action_vec)
-
         memory = state.carry.memory
         if memory is None:
-            return decoder
-        fit = residual.fit(
-            decoder, memory.actions, memory.outcomes, memory.valid().astype(jnp.float32)
-        )
-        return lambda action_vec: residual.corrected(fit, decoder(action_vec), action_vec)
+            return lambda action_vec: self.outcome(params, latent, state, action_vec)
+        readouts = jax.tree.map(lambda *m: jnp.stack(m), memory, memory.forgotten())
+        valid = memory.valid().astype(jnp.float32)
+
+        def decoder(readout):
+            return lambda action_vec: self._decode(params, latent, state, action_vec, readout)
+
+        fits = jax.vmap(
+            lambda readout: residual.fit(decoder(readout), memory.actions, memory.outcomes, valid)
+        )(readouts)
+
+        def predictive(action_vec):
+            def one(readout, fit):
+                return residual.corrected(fit, decoder(readout)(action_vec), action_vec)
+
+            return residual.mixture(jax.vmap(one)(readouts, fits))
+
+        return predictive
 
     def expected_reward(self, dist: Gaussian, features: Features) -> jax.Array:
         if self.family.outcome_kind == "bernoulli":

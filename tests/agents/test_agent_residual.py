@@ -57,3 +57,14 @@ def test_with_nothing_remembered_the_predictive_is_the_decoders():
     out = residual.corrected(fit, decoder(action), action)
     np.testing.assert_allclose(out.mean, decoder(action).mean, atol=1e-6)
     np.testing.assert_allclose(out.log_std, decoder(action).log_std, atol=1e-6)
+
+
+def test_a_mixture_keeps_the_mean_and_adds_the_disagreement_to_the_variance():
+    pair = Gaussian(jnp.array([0.0, 2.0]), jnp.log(jnp.array([1.0, 0.5])))
+    mixed = residual.mixture(pair)
+    np.testing.assert_allclose(mixed.mean, 1.0, atol=1e-6)
+    # Mean variance (1 + 0.25) / 2 plus the spread of the means, 1.
+    np.testing.assert_allclose(np.exp(2 * mixed.log_std), 0.625 + 1.0, rtol=1e-5)
+    same = residual.mixture(Gaussian(jnp.array([0.3, 0.3]), jnp.log(jnp.array([0.2, 0.2]))))
+    np.testing.assert_allclose(same.mean, 0.3, atol=1e-6)
+    np.testing.assert_allclose(same.log_std, np.log(0.2), atol=1e-5)

@@ -140,6 +140,27 @@ def test_batches_with_pending_experiments_and_pools(continuous_agent):
         agent.propose(pool, belief, np.zeros((0, 2)), 11, SMALL, jax.random.key(1), excluded)
 
 
+def test_the_conditioned_predictive_interpolates_the_remembered_observations(continuous_agent):
+    """Both residual fits of ``corrected_outcome`` (over the decoder reading its memory, and
+    from the latent alone) interpolate what was measured, so their mixture does; away from
+    the data it is unsure."""
+    agent = continuous_agent
+    space = DesignSpace.build(
+        [{"name": f"x{i}", "type": "continuous", "low": 0.0, "high": 1.0} for i in range(2)]
+    )
+    belief = agent.init_belief(space, 0, "cumulative")
+    for x in np.random.default_rng(5).uniform(size=(5, 2)):
+        belief = agent.update(space, belief, x, float(np.sin(6 * x).sum()))
+    hyper = agent._hyper(belief)
+    memory = hyper.carry.memory
+    measured = int(memory.count)
+    predictive = jax.vmap(agent.planning.corrected_outcome(agent.params, hyper))
+    at_data = predictive(memory.actions[:measured])
+    np.testing.assert_allclose(at_data.mean, memory.outcomes[:measured], atol=0.05)
+    far = predictive(jnp.asarray(agent.action_vector(space, np.array([[0.0, 1.0], [1.0, 0.0]]))))
+    assert float(jnp.exp(at_data.log_std).max()) < 0.5 * float(jnp.exp(far.log_std).min())
+
+
 def _acquisition(agent, space, hyper, point, bonus=0.0) -> float:
     """The reward mode's immediate expected reward plus ``bonus`` stds at a frame point, on
     the predictive conditioned on the remembered observations."""
