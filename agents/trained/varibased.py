@@ -147,8 +147,6 @@ class _Trained(Agent):
     ood_keys: ClassVar[tuple[str, ...]] = ("nll",)
     # The share of the planner's prior atoms drawn uniformly (``BeliefPlanning``).
     uniform_share: ClassVar[float] = 0.0
-    # Whether the cumulative-mode box search imagines with ``BeliefPlanning.conditioned_model``.
-    conditioned_planning: ClassVar[bool] = False
     # Adam steps of ``BeliefPlanning.ascend_reward`` after a box search in best_found mode.
     reward_ascent_steps: ClassVar[int] = 0
     # Uniform points that also start that ascent (the best of REWARD_ASCENT_RAW_SAMPLES).
@@ -310,15 +308,22 @@ class _Trained(Agent):
     def _box_action(self, config: SMCConfig, best_found: bool, key, hyper):
         """The search of the campaign's reward mode, then an ascent of its acquisition
         (``reward_ascent_steps``) from the pick and ``reward_ascent_starts`` uniform starts
-        that may win over it. In best_found mode the planner imagines with the decoder alone
-        and the acquisition is the expected improvement. In cumulative mode the planner
-        imagines with the predictive conditioned on what was measured
-        (``conditioned_planning``) and the acquisition is an upper confidence bound whose
-        bonus falls to zero at the last experiment (``exploration_bonus``); with no bonus
-        the ascent would climb the predictive mean and undo the planner's exploration."""
-        conditioned = self.conditioned_planning and not best_found
-        model = self.planning.conditioned_model if conditioned else self.planning.model
-        out = run_smc(self.params, key, hyper, model=model, config=config)
+        that may win over it. The planner imagines with the decoder alone; the acquisition
+        is the expected improvement in best_found mode and in cumulative mode an upper
+        confidence bound whose bonus falls to zero at the last experiment
+        (``exploration_bonus``): with no bonus the ascent would climb the predictive mean
+        and undo the planner's exploration.
+
+        Imagining with the conditioned predictive (a GP fit per particle) once lowered the
+        cumulative regret at D = 2 and 4 by 0.9-3.5, but with the cumulative-mode ascent
+        after the search it no longer mattered (seeds 4242 and 1000003, 128 tasks per cell,
+        paired 99% BCa intervals): the mean cumulative regret moved by -0.25 to +0.13 in the
+        12 cells (fourier D=2 8.49 to 8.47, gp D=4 42.18 to 42.32, fourier D=1 7.20 to 7.21;
+        gp D=2 16.41 to 16.17, the one change whose interval excludes zero), and the median
+        proposal took 2.6-4.7 ms instead of 6.6-11.6 ms. In best_found mode it raised the
+        median simple regret at T = 10 before the mixture (``residual.mixture``; gp D=2:
+        0.27 to 0.40) and tied after it in the 9 cells rerun (gp D=2: 0.39 to 0.34)."""
+        out = run_smc(self.params, key, hyper, model=self.planning.model, config=config)
         action = self.planning.action_vector(
             self.planning.decision(out.root_actions, out.root_probs)
         )
@@ -546,12 +551,6 @@ class VariBAsEDAgent(_Trained):
     # or 2 did no better. Without the uniform starts (the pick's ascent alone) fourier D=4
     # fell less (12.84); 8 starts tied with 4 in the D = 2 and 4 cells of both seeds.
     exploration_bonus = math.sqrt(2.0)
-    # Against imagining with the decoder alone, in cumulative mode (seeds 4242 and 1000003,
-    # 128 tasks per cell, paired 99% BCa intervals): mean cumulative regret lower in fourier
-    # D=2 and 4 and gp D=2 and 4 on both seeds (by 0.9-3.5), ties at D=1. In best_found mode
-    # it raised the median simple regret at T = 10 (gp D=2: 0.27 to 0.40), so it is off there.
-    # A GP fit per particle: 5.8 ms a proposal against 0.7 ms in the paired runs (same load).
-    conditioned_planning = True
 
     def unsupported_reason(self, space: DesignSpace) -> str | None:
         if any(p.type == "categorical" for p in space.parameters):

@@ -7,15 +7,14 @@ the reward from the outcome decoder's *mean* (expected improvement in ``best_fou
 imagines an outcome from the decoder's predictive, and advances the belief with the
 sequence model, exactly as a real observation does (``absorb``).
 
-``conditioned_model`` imagines with the decoder's predictive under the sampled latent first
-conditioned on the observations the carry's memory holds (``agents.belief.residual``), so
-imagined rewards and outcomes agree with what was measured; the hosted ``varibased`` agent
-searches with it in cumulative mode. Training plans with ``model``, the decoder alone.
+Training and the hosted agents plan with ``model``, the decoder alone; the hosted
+``varibased`` agent then climbs an acquisition of ``corrected_outcome``, the decoder's
+predictive conditioned on the observations the carry's memory holds
+(``agents.belief.residual``).
 """
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -90,13 +89,6 @@ class BeliefPlanning:
         self.net, self.family, self.uniform_share = net, family, uniform_share
         self.model: Model = network_model(
             self._sample_actions, self._log_prior, self._value, self._imagine, discount=1.0
-        )
-        self.conditioned_model: Model = network_model(
-            self._sample_actions,
-            self._log_prior,
-            self._value,
-            functools.partial(self._imagine, conditioned=True),
-            discount=1.0,
         )
 
     # --- frame conversions ------------------------------------------------------------
@@ -185,15 +177,13 @@ class BeliefPlanning:
             params, latent, self.features(state), action_vec, memory, method="outcome"
         )
 
-    def corrected_outcome(
-        self, params, state: HyperState, latent: jax.Array | None = None
-    ) -> Callable[[jax.Array], Gaussian]:
-        """The predictive at ``latent`` (the belief's mean by default), conditioned by
+    def corrected_outcome(self, params, state: HyperState) -> Callable[[jax.Array], Gaussian]:
+        """The predictive at the belief's mean latent, conditioned by
         ``agents.belief.residual`` on the observations the carry's memory holds (the
         decoder's own without a memory): the equal mixture of two residual GPs, one over
         the decoder as it reads the memory and one over the decoder from the latent alone
         (``residual.mixture`` says why both)."""
-        latent = state.belief.mean if latent is None else latent
+        latent = state.belief.mean
         memory = state.carry.memory
         if memory is None:
             return lambda action_vec: self.outcome(params, latent, state, action_vec)
@@ -303,14 +293,11 @@ class BeliefPlanning:
     def _value(self, params, state: HyperState):
         return self.net.apply(params, state.belief.mean, self.features(state), method="value")
 
-    def _imagine(self, params, key, state: HyperState, action, conditioned: bool = False):
+    def _imagine(self, params, key, state: HyperState, action):
         latent_key, outcome_key = jax.random.split(key)
         action_vec = self.action_vector(action)
         latent = gaussian_sample(latent_key, state.belief)
-        if conditioned:
-            dist = self.corrected_outcome(params, state, latent)(action_vec)
-        else:
-            dist = self.outcome(params, latent, state, action_vec)
+        dist = self.outcome(params, latent, state, action_vec)
         reward = self.expected_reward(dist, state.features)
         next_state = self.absorb(params, state, action_vec, self.sample_outcome(outcome_key, dist))
         return next_state, reward, next_state.features.t >= self.family.horizon

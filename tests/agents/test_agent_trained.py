@@ -227,32 +227,6 @@ def test_the_cumulative_bonus_falls_to_zero_at_the_last_experiment(continuous_ag
     assert bonus[horizon - 1] == bonus[horizon] == 0.0
 
 
-def test_the_planner_imagines_with_the_predictive_conditioned_on_what_was_measured(
-    continuous_agent,
-):
-    """The hosted planner's imagined outcome at a measured design is, whatever task latent
-    the particle drew, close to what was measured there; the decoder alone is not."""
-    agent = continuous_agent
-    space = DesignSpace.build(
-        [{"name": f"x{i}", "type": "continuous", "low": 0.0, "high": 1.0} for i in range(2)]
-    )
-    belief = agent.init_belief(space, 0, "cumulative")
-    rng = np.random.default_rng(5)
-    for x in rng.uniform(size=(5, 2)):
-        belief = agent.update(space, belief, x, float(np.sin(6 * x).sum()))
-    hyper = agent._hyper(belief)
-    measured, outcome = hyper.carry.memory.actions[2], hyper.carry.memory.outcomes[2]
-    assert agent.conditioned_planning
-    errors = {}
-    for name in ("conditioned_model", "model"):
-        step = getattr(agent.planning, name).step
-        rewards = jax.vmap(step, (None, 0, None, None))(
-            agent.params, jax.random.split(jax.random.key(0), 16), hyper, measured
-        )[1]  # cumulative mode: the reward is the predictive mean
-        errors[name] = float(jnp.max(jnp.abs(rewards - outcome)))
-    assert errors["conditioned_model"] < 0.05 < errors["model"]
-
-
 def test_pool_atoms_mix_the_policy_density_with_a_uniform_draw(continuous_agent):
     """Over a pool the planner's prior is the policy density over the unused candidates mixed
     with a uniform draw over them (``uniform_share``): a used candidate has no mass, every
