@@ -124,7 +124,12 @@ def mixture(components: Gaussian) -> Gaussian:
     (fourier 6.7 to 7.2 and 7.0 to 7.8; gp 4.9 to 6.1 significantly, 5.3 to 4.9). The mean
     final simple regret of 1-D campaigns rose in both modes (best_found: 0 to 0.006-0.014,
     significantly in all four), the price of a less wasteful search there. The latent
-    decoder's fit alone lost more of the 1-D final regret (gp, cumulative: 0.08 to 0.21)."""
+    decoder's fit alone lost more of the 1-D final regret (gp, cumulative: 0.08 to 0.21).
+    A third component, the same fit over a flat prior (mean 0, std 1: a plain GP of the
+    standardised outcomes), moved the cumulative regret both ways within the intervals in
+    cumulative mode (fourier D=4 11.42 to 11.17, gp D=4 42.18 to 42.99) and in best_found
+    mode raised the median simple regret at T = 10 at D = 4 (fourier 0.41 to 0.48 and
+    0.41 to 0.46, gp 1.66 to 1.86), though it lowered the 1-D cumulative regret there."""
     mean = jnp.mean(components.mean, axis=0)
     second = jnp.mean(components.mean**2 + jnp.exp(2.0 * components.log_std), axis=0)
     return Gaussian(mean, 0.5 * jnp.log(jnp.maximum(second - mean**2, 1e-12)))

@@ -64,7 +64,11 @@ from agents.training.tasks import (
 )
 
 CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
-REWARD_ASCENT_LEARNING_RATE = 0.01  # frame units per step; the frame is the unit cube
+# Frame units per step (the frame is the unit cube). Decaying it to zero over the ascent (a
+# cosine schedule) tied in best_found mode (seeds 4242 and 1000003, 128 tasks per cell): the
+# median simple regret at T = 10 moved both ways within the noise (fourier D=1 8.4e-5 to
+# 1.0e-4, gp D=2 0.28 to 0.23), so the picks are not limited by the ascent's last steps.
+REWARD_ASCENT_LEARNING_RATE = 0.01
 REWARD_ASCENT_RAW_SAMPLES = 128  # uniform points scored for the ascent's extra starts
 
 
@@ -550,6 +554,14 @@ class VariBAsEDAgent(_Trained):
     # square root of the remaining share tied with the linear fall, and a first bonus of 1
     # or 2 did no better. Without the uniform starts (the pick's ascent alone) fourier D=4
     # fell less (12.84); 8 starts tied with 4 in the D = 2 and 4 cells of both seeds.
+    # Rechecked over the mixed predictive (``residual.mixture``): a bonus held at sqrt 2 up
+    # to the last experiment found the 1-D optimum more often (mean final simple regret,
+    # fourier D=1 0.23 to 0.09 and 0.20 to 0.12, gp D=1 0.09 to 0.04 and 0.13 to 0.06) but
+    # lowered the 1-D cumulative regret only within the intervals (fourier 7.75 to 7.30, gp
+    # 6.06 to 5.68) and raised it at D = 2 and 4 (fourier D=4 11.42 to 12.73, gp D=4 42.2 to
+    # 47.9, both significant). In best_found mode, adding the bonus to the expected
+    # improvement or climbing the bound instead raised the median simple regret at T = 10
+    # at D >= 2 (fourier D=2 0.19 to 0.25 and 0.28).
     exploration_bonus = math.sqrt(2.0)
 
     def unsupported_reason(self, space: DesignSpace) -> str | None:
