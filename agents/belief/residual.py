@@ -9,12 +9,28 @@ outcomes are) and makes the predictive interpolate what was measured.
 
 The kernel is ``k(x, x') = a s(x) s(x') m(x, x')``: ``s`` the decoder's predictive std,
 ``m`` the unit Matérn-5/2 of ``agents.baselines.gp_model`` with an isotropic length-scale
-chosen among ``LENGTHSCALES``, and ``a`` an amplitude that says how far off the decoder's
-std was where it was checked. The scaled residuals ``(y - mu(x)) / s(x)`` are the data; for
-each length-scale ``a`` is the MAP estimate in closed form under the prior density
+among ``LENGTHSCALES``, and ``a`` an amplitude that says how far off the decoder's std was
+where it was checked. The scaled residuals ``(y - mu(x)) / s(x)`` are the data; for each
+length-scale ``a`` is the MAP estimate in closed form under the prior density
 ``a^(-PRIOR_COUNT / 2) exp(-PRIOR_COUNT / (2 a))`` (inverse-gamma in shape, mode 1, worth
-``PRIOR_COUNT`` residuals), and the pair with the higher score is kept. With
-nothing observed ``a`` is 1 and the corrected predictive is the decoder's own.
+``PRIOR_COUNT`` residuals). The predictive averages the length-scales, each weighted by its
+score (evidence and prior at its MAP ``a``; a uniform prior over the grid). With nothing
+observed ``a`` is 1 and the corrected predictive is the decoder's own.
+
+Against keeping the best-scoring length-scale alone (seeds 4242 and 1000003, 128 tasks per
+cell, paired 99% BCa intervals), averaging lowered the mean cumulative regret of 1-D
+campaigns in cumulative mode (fourier 7.75 to 6.48 and 7.21 to 6.60, both significant; gp
+4.84 to 4.61 and 6.06 to 5.40), tied at D = 4 (gp 42.3 to 43.0 and 43.4 to 41.1) and moved
+D = 2 both ways within the intervals (fourier 8.47 to 7.76 and 8.39 to 8.62, gp 15.9 to
+16.5 and 16.2 to 16.7). In best_found mode it lowered the median simple regret at T = 10 at
+D = 2 (gp 0.39 to 0.16 and 0.28 to 0.20, fourier 0.19 to 0.11 and 0.19 to 0.20) and in all
+four D = 4 cells (gp 1.92 to 1.79), tied in 1-D, and raised the 1-D gp cumulative regret
+(6.51 to 6.90 and 6.61 to 7.22, significant) while finding its optimum more often (mean
+final simple regret 0.006 to 0.000-0.001, significant). A single committed length-scale
+extrapolates with the confidence of the one explanation the few points favour; the average
+keeps the doubt the points leave. Its ten residual predictions per query instead of two
+cost nothing measurable: a proposal after 10 observations took a median 2.4-4.5 ms against
+2.9-7.8 ms before (D = 1, 2, 4, both modes, two alternating in-process runs of 100).
 
 The hosted agents condition two decoders this way, the one that reads the memory and the
 one that answers from the latent alone, and plan with the ``mixture`` of the two.
@@ -57,11 +73,14 @@ PRIOR_COUNT = 2.0
 
 
 class ResidualFit(NamedTuple):
+    """One fit per length-scale of ``LENGTHSCALES`` (leading axis [L])."""
+
     posterior: GPPosterior  # the unit-amplitude GP of the scaled residuals
-    log_amplitude: jax.Array  # [] log ``a``: the residuals' variance relative to s(x)^2
+    log_amplitude: jax.Array  # [L] log ``a``: the residuals' variance relative to s(x)^2
+    log_weight: jax.Array  # [L] normalised log posterior weight of the length-scale
 
 
-def _fit_amplitude(params: GPParams, data: GPData) -> tuple[ResidualFit, jax.Array]:
+def _fit_amplitude(params: GPParams, data: GPData) -> tuple[GPPosterior, jax.Array, jax.Array]:
     """The residual fit at one length-scale and its log evidence plus log prior. The Gram
     matrix is ``a`` times the unit one (the noise is relative), so one Cholesky serves every
     ``a`` and the MAP ``a`` is ``(y K^-1 y + PRIOR_COUNT) / (n + PRIOR_COUNT)``."""
@@ -73,7 +92,7 @@ def _fit_amplitude(params: GPParams, data: GPData) -> tuple[ResidualFit, jax.Arr
     log_det = 2.0 * jnp.sum(jnp.log(jnp.diag(posterior.chol))) + count * log_amplitude
     log_prior = -0.5 * PRIOR_COUNT * (log_amplitude + 1.0 / amplitude)
     score = -0.5 * quadratic / amplitude - 0.5 * log_det + log_prior
-    return ResidualFit(posterior, log_amplitude), score
+    return posterior, log_amplitude, score
 
 
 def fit(
@@ -89,21 +108,27 @@ def fit(
         jnp.log(jnp.asarray(LENGTHSCALES, jnp.float32))[:, None] * jnp.ones((1, dim)),
         jnp.full((len(LENGTHSCALES),), LOG_NOISE, jnp.float32),
     )
-    fits, scores = jax.vmap(lambda params: _fit_amplitude(params, data))(grid)
-    return jax.tree.map(lambda leaf: leaf[jnp.argmax(scores)], fits)
+    posteriors, log_amplitudes, scores = jax.vmap(lambda params: _fit_amplitude(params, data))(grid)
+    return ResidualFit(posteriors, log_amplitudes, jax.nn.log_softmax(scores))
 
 
 def corrected(residual: ResidualFit, prior: Gaussian, action: jax.Array) -> Gaussian:
     """The decoder's predictive ``prior`` at ``action`` [A], conditioned on the residuals:
-    the latent (noise-free) posterior of the outcome there."""
-    mean, var = predict(residual.posterior, action[None])
-    std = jnp.exp(prior.log_std)
-    log_std = prior.log_std + 0.5 * (residual.log_amplitude + jnp.log(var[0]))
-    return Gaussian(prior.mean + std * mean[0], log_std)
+    the latent (noise-free) posterior of the outcome there, averaged over the length-scales
+    by their weights."""
+
+    def one(posterior, log_amplitude):
+        mean, var = predict(posterior, action[None])
+        log_std = prior.log_std + 0.5 * (log_amplitude + jnp.log(var[0]))
+        return Gaussian(prior.mean + jnp.exp(prior.log_std) * mean[0], log_std)
+
+    per_scale = jax.vmap(one)(residual.posterior, residual.log_amplitude)
+    return mixture(per_scale, residual.log_weight)
 
 
-def mixture(components: Gaussian) -> Gaussian:
-    """The moment-matched equal mixture of Gaussians stacked on the leading axis [K].
+def mixture(components: Gaussian, log_weights: jax.Array | None = None) -> Gaussian:
+    """The moment-matched mixture of Gaussians stacked on the leading axis [K], equal unless
+    normalised ``log_weights`` [K] are given.
 
     ``BeliefPlanning.corrected_outcome`` mixes two residual fits. Over the decoder as it
     reads the memory the residuals are in-sample (the decoder attended to the very points),
@@ -130,6 +155,8 @@ def mixture(components: Gaussian) -> Gaussian:
     cumulative mode (fourier D=4 11.42 to 11.17, gp D=4 42.18 to 42.99) and in best_found
     mode raised the median simple regret at T = 10 at D = 4 (fourier 0.41 to 0.48 and
     0.41 to 0.46, gp 1.66 to 1.86), though it lowered the 1-D cumulative regret there."""
-    mean = jnp.mean(components.mean, axis=0)
-    second = jnp.mean(components.mean**2 + jnp.exp(2.0 * components.log_std), axis=0)
+    count = components.mean.shape[0]
+    weights = jnp.full((count,), 1.0 / count) if log_weights is None else jnp.exp(log_weights)
+    mean = weights @ components.mean
+    second = weights @ (components.mean**2 + jnp.exp(2.0 * components.log_std))
     return Gaussian(mean, 0.5 * jnp.log(jnp.maximum(second - mean**2, 1e-12)))

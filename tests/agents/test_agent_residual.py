@@ -32,10 +32,11 @@ def test_it_interpolates_what_was_measured_and_keeps_the_decoder_elsewhere():
     np.testing.assert_allclose(at_data.mean, y[:6], atol=0.02)
     assert np.all(np.exp(at_data.log_std) < 0.05)
     # Far from every observation the decoder's mean comes back, and its std scaled by the
-    # fitted amplitude: the residuals were larger than the decoder's 0.5 said.
+    # fitted amplitudes (averaged by the length-scales' weights): the residuals were larger
+    # than the decoder's 0.5 said.
     far = jnp.array([5.0, 5.0, 0.0])
     np.testing.assert_allclose(predictive(far).mean, decoder(far).mean, atol=1e-4)
-    amplitude = float(jnp.exp(fit.log_amplitude))
+    amplitude = float(jnp.exp(fit.log_weight) @ jnp.exp(fit.log_amplitude))
     assert amplitude > 1.5
     np.testing.assert_allclose(
         predictive(far).log_std, decoder(far).log_std + 0.5 * np.log(amplitude), atol=1e-4
@@ -47,7 +48,22 @@ def test_residuals_smaller_than_the_decoder_says_shrink_its_std():
     y = jax.vmap(decoder)(x).mean + 0.05 * jnp.sin(7.0 * x[:, 0])
     fit = residual.fit(decoder, x, y, jnp.ones(8))
     # (0 + PRIOR_COUNT) / (8 + PRIOR_COUNT) is the floor with residuals of zero.
-    assert float(jnp.exp(fit.log_amplitude)) < 0.3
+    assert float(jnp.exp(fit.log_weight) @ jnp.exp(fit.log_amplitude)) < 0.3
+
+
+def test_the_length_scales_share_the_fit_by_their_evidence():
+    x = jnp.linspace(0.0, 1.0, 8)[:, None]
+    weights = {}
+    for name, wave in (("slow", 1.0), ("fast", 12.0)):
+        y = jax.vmap(decoder)(x).mean + 0.5 * jnp.sin(wave * x[:, 0])
+        weights[name] = np.exp(residual.fit(decoder, x, y, jnp.ones(8)).log_weight)
+        np.testing.assert_allclose(weights[name].sum(), 1.0, rtol=1e-5)
+    # The slow wave is explained by the longest length-scale; eight points of the fast one
+    # leave the two shortest open, and the predictive averages over both.
+    scales = np.asarray(residual.LENGTHSCALES)
+    assert scales[np.argmax(weights["slow"])] == max(scales)
+    assert np.all(np.sort(weights["fast"])[-2:] > 0.3)
+    assert weights["fast"] @ scales < 0.2
 
 
 def test_with_nothing_remembered_the_predictive_is_the_decoders():
