@@ -55,7 +55,13 @@ from agents.baselines.gp_model import (
 from agents.networks.heads import Gaussian
 
 # Frame units (the unit cube): from finer than the training priors' shortest (0.1, the
-# ``gp`` prior) to longer than a fourier task's slowest wave.
+# ``gp`` prior) to longer than a fourier task's slowest wave. Isotropic, though the ``gp``
+# prior draws a length-scale per dimension: adding 11 per-dimension vectors (a Halton set,
+# log-uniform in the same range) to the average lowered the cumulative regret within the
+# intervals in 10 of 12 cells of cumulative mode (fourier D=4 11.18 to 10.91, gp D=4 split:
+# 41.1 to 42.6 and 43.0 to 41.7) but raised the best_found median simple regret at T = 10 at
+# D = 2 (gp 0.16 to 0.23 and 0.20 to 0.22, fourier 0.11 to 0.15) and took about 1.5x the
+# proposal time (seeds 4242 and 1000003, 128 tasks per cell).
 LENGTHSCALES = (0.05, 0.1, 0.2, 0.4, 0.8)
 LOG_NOISE = math.log(1e-3)  # variance of the scaled residuals: the tasks are noise-free
 
