@@ -29,8 +29,9 @@ four D = 4 cells (gp 1.92 to 1.79), tied in 1-D, and raised the 1-D gp cumulativ
 final simple regret 0.006 to 0.000-0.001, significant). A single committed length-scale
 extrapolates with the confidence of the one explanation the few points favour; the average
 keeps the doubt the points leave. Its ten residual predictions per query instead of two
-cost nothing measurable: a proposal after 10 observations took a median 2.4-4.5 ms against
-2.9-7.8 ms before (D = 1, 2, 4, both modes, two alternating in-process runs of 100).
+raised the median proposal time after 10 observations from 3.5-6.3 ms to 5.3-7.6 ms (D = 1,
+2, 4, both modes, two alternating in-process runs of 100 proposals each); predicting through
+the inverse Cholesky factors (``ResidualFit.chol_inverse``) brought it to 4.8-7.0 ms.
 
 The hosted agents condition two decoders this way, the one that reads the memory and the
 one that answers from the latent alone, and plan with the ``mixture`` of the two.
@@ -45,13 +46,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from agents.baselines.gp_model import (
-    GPData,
-    GPParams,
-    GPPosterior,
-    condition,
-    predict,
-)
+from agents.baselines.gp_model import GPData, GPParams, GPPosterior, condition, matern52
 from agents.networks.heads import Gaussian
 
 # Frame units (the unit cube): from finer than the training priors' shortest (0.1, the
@@ -84,6 +79,9 @@ class ResidualFit(NamedTuple):
     posterior: GPPosterior  # the unit-amplitude GP of the scaled residuals
     log_amplitude: jax.Array  # [L] log ``a``: the residuals' variance relative to s(x)^2
     log_weight: jax.Array  # [L] normalised log posterior weight of the length-scale
+    # [L, S, S] inverse of each Cholesky factor: a prediction is then two products (the
+    # ascent predicts dozens of times per fit, and small triangular solves are slow on CPU)
+    chol_inverse: jax.Array
 
 
 def _fit_amplitude(params: GPParams, data: GPData) -> tuple[GPPosterior, jax.Array, jax.Array]:
@@ -115,7 +113,11 @@ def fit(
         jnp.full((len(LENGTHSCALES),), LOG_NOISE, jnp.float32),
     )
     posteriors, log_amplitudes, scores = jax.vmap(lambda params: _fit_amplitude(params, data))(grid)
-    return ResidualFit(posteriors, log_amplitudes, jax.nn.log_softmax(scores))
+    identity = jnp.eye(x.shape[0], dtype=jnp.float32)
+    inverse = jax.vmap(lambda c: jax.scipy.linalg.solve_triangular(c, identity, lower=True))
+    return ResidualFit(
+        posteriors, log_amplitudes, jax.nn.log_softmax(scores), inverse(posteriors.chol)
+    )
 
 
 def corrected(residual: ResidualFit, prior: Gaussian, action: jax.Array) -> Gaussian:
@@ -123,12 +125,14 @@ def corrected(residual: ResidualFit, prior: Gaussian, action: jax.Array) -> Gaus
     the latent (noise-free) posterior of the outcome there, averaged over the length-scales
     by their weights."""
 
-    def one(posterior, log_amplitude):
-        mean, var = predict(posterior, action[None])
-        log_std = prior.log_std + 0.5 * (log_amplitude + jnp.log(var[0]))
-        return Gaussian(prior.mean + jnp.exp(prior.log_std) * mean[0], log_std)
+    def one(posterior, log_amplitude, chol_inverse):
+        data = posterior.data
+        k_cross = matern52(posterior.params, action[None], data.x)[0] * data.mask
+        var = jnp.maximum(1.0 - jnp.sum((chol_inverse @ k_cross) ** 2), 1e-10)
+        log_std = prior.log_std + 0.5 * (log_amplitude + jnp.log(var))
+        return Gaussian(prior.mean + jnp.exp(prior.log_std) * (k_cross @ posterior.alpha), log_std)
 
-    per_scale = jax.vmap(one)(residual.posterior, residual.log_amplitude)
+    per_scale = jax.vmap(one)(residual.posterior, residual.log_amplitude, residual.chol_inverse)
     return mixture(per_scale, residual.log_weight)
 
 
