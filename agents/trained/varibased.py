@@ -461,6 +461,12 @@ class _Trained(Agent):
 
     # --- summaries ----------------------------------------------------------------------
     def _moments_fn(self, params, hyper, actions):
+        """The predictive the agent acts on: for real-valued outcomes the conditioned one of
+        the ascent (``BeliefPlanning.corrected_outcome``), which passes through what was
+        measured; for binary ones the belief mixture's probability."""
+        if self.family.outcome_kind != "bernoulli":
+            dist = jax.vmap(self.planning.corrected_outcome(params, hyper))(actions)
+            return dist.mean, jnp.exp(dist.log_std)
         # A fixed key, made inside the trace: a summary is a function of the belief alone,
         # and an eager key cost a tenth of a millisecond per call.
         keys = jax.random.split(jax.random.key(0), actions.shape[0])
