@@ -173,11 +173,18 @@ def fit(
     return jax.tree.map(lambda leaf: leaf[jnp.argmin(losses)], fitted)
 
 
-def predict(post: GPPosterior, xq: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Latent (noise-free) posterior mean and variance at ``xq`` [Q, d]."""
+def predict(
+    post: GPPosterior, xq: jax.Array, chol_inverse: jax.Array | None = None
+) -> tuple[jax.Array, jax.Array]:
+    """Latent (noise-free) posterior mean and variance at ``xq`` [Q, d]. A caller that
+    predicts many times per posterior may pass the inverse of ``post.chol``: a product then
+    replaces the triangular solve, which is slow for small matrices on CPU."""
     k_cross = matern52(post.params, xq, post.data.x) * post.data.mask[None, :]
     mean = k_cross @ post.alpha
-    v = jax.scipy.linalg.solve_triangular(post.chol, k_cross.T, lower=True)
+    if chol_inverse is None:
+        v = jax.scipy.linalg.solve_triangular(post.chol, k_cross.T, lower=True)
+    else:
+        v = chol_inverse @ k_cross.T
     var = 1.0 - jnp.sum(v**2, axis=0)
     return mean, jnp.maximum(var, 1e-10)
 

@@ -46,7 +46,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from agents.baselines.gp_model import GPData, GPParams, GPPosterior, condition, matern52
+from agents.baselines.gp_model import GPData, GPParams, GPPosterior, condition, predict
 from agents.networks.heads import Gaussian
 
 # Frame units (the unit cube): from finer than the training priors' shortest (0.1, the
@@ -79,8 +79,8 @@ class ResidualFit(NamedTuple):
     posterior: GPPosterior  # the unit-amplitude GP of the scaled residuals
     log_amplitude: jax.Array  # [L] log ``a``: the residuals' variance relative to s(x)^2
     log_weight: jax.Array  # [L] normalised log posterior weight of the length-scale
-    # [L, S, S] inverse of each Cholesky factor: a prediction is then two products (the
-    # ascent predicts dozens of times per fit, and small triangular solves are slow on CPU)
+    # [L, S, S] inverse of each Cholesky factor for ``gp_model.predict`` (the ascent
+    # predicts dozens of times per fit)
     chol_inverse: jax.Array
 
 
@@ -126,11 +126,9 @@ def corrected(residual: ResidualFit, prior: Gaussian, action: jax.Array) -> Gaus
     by their weights."""
 
     def one(posterior, log_amplitude, chol_inverse):
-        data = posterior.data
-        k_cross = matern52(posterior.params, action[None], data.x)[0] * data.mask
-        var = jnp.maximum(1.0 - jnp.sum((chol_inverse @ k_cross) ** 2), 1e-10)
-        log_std = prior.log_std + 0.5 * (log_amplitude + jnp.log(var))
-        return Gaussian(prior.mean + jnp.exp(prior.log_std) * (k_cross @ posterior.alpha), log_std)
+        mean, var = predict(posterior, action[None], chol_inverse)
+        log_std = prior.log_std + 0.5 * (log_amplitude + jnp.log(var[0]))
+        return Gaussian(prior.mean + jnp.exp(prior.log_std) * mean[0], log_std)
 
     per_scale = jax.vmap(one)(residual.posterior, residual.log_amplitude, residual.chol_inverse)
     return mixture(per_scale, residual.log_weight)
