@@ -69,7 +69,17 @@ CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
 # median simple regret at T = 10 moved both ways within the noise (fourier D=1 8.4e-5 to
 # 1.0e-4, gp D=2 0.28 to 0.23), so the picks are not limited by the ascent's last steps.
 REWARD_ASCENT_LEARNING_RATE = 0.01
-REWARD_ASCENT_RAW_SAMPLES = 128  # uniform points scored for the ascent's extra starts
+# Uniform points scored for the ascent's extra starts, by the campaign's number of
+# parameters D: 32 per orthant of the cube, at least 128. Against 128 at D = 4 (seeds 4242
+# and 1000003, 128 tasks per cell, paired 99% BCa intervals), 512 lowered the mean
+# cumulative regret in all eight cells of both modes (cumulative mode: fourier 11.25 to
+# 10.76 and 11.19 to 10.98, gp 42.98 to 41.68 and 41.10 to 40.52; best_found mode: gp 52.44
+# to 50.19, significant) and the median simple regret at T = 10 of best_found mode in three
+# of four (fourier 0.397 to 0.380 and 0.399 to 0.389, gp 1.64 to 1.61, 1.79 tied); 1024
+# moved them both ways (cumulative mode: gp 42.98 to 41.21 and 41.10 to 41.52). At D = 2,
+# 512 raised the cumulative regret of fourier campaigns (7.75 to 8.26, significant; 8.62 to
+# 8.66) and tied in gp (16.51 to 16.47). D = 3 (256) sits between, unvalidated.
+REWARD_ASCENT_RAW_SAMPLES = {1: 128, 2: 128, 3: 256, 4: 512}
 
 
 def checkpoint_paths(name: str, directory: Path = CHECKPOINTS) -> tuple[Path, Path]:
@@ -92,6 +102,7 @@ class _Plan:
     choose_keys: jax.Array  # [count] one per batch item: its search
     fantasy_keys: jax.Array  # [count] and its fantasised outcome
     first_choose_key: jax.Array  # choose_keys[0]
+    raw_samples: int  # REWARD_ASCENT_RAW_SAMPLES of the campaign's dimension
     first_action: np.ndarray | None = None
 
 
@@ -309,14 +320,14 @@ class _Trained(Agent):
         return self.planning.absorb(params, hyper, action_vec, outcome)
 
     # The searches read ``self.params`` inside the trace (``self`` is static): constants too.
-    def _box_action(self, config: SMCConfig, best_found: bool, key, hyper):
+    def _box_action(self, config: SMCConfig, best_found: bool, raw_samples: int, key, hyper):
         """The search of the campaign's reward mode, then an ascent of its acquisition
         (``reward_ascent_steps``) from the pick and ``reward_ascent_starts`` uniform starts
-        that may win over it. The planner imagines with the decoder alone; the acquisition
-        is the expected improvement in best_found mode and in cumulative mode an upper
-        confidence bound whose bonus falls to zero at the last experiment
-        (``exploration_bonus``): with no bonus the ascent would climb the predictive mean
-        and undo the planner's exploration.
+        (the best of ``raw_samples``) that may win over it. The planner imagines with the
+        decoder alone; the acquisition is the expected improvement in best_found mode and in
+        cumulative mode an upper confidence bound whose bonus falls to zero at the last
+        experiment (``exploration_bonus``): with no bonus the ascent would climb the
+        predictive mean and undo the planner's exploration.
 
         Imagining with the conditioned predictive (a GP fit per particle) once lowered the
         cumulative regret at D = 2 and 4 by 0.9-3.5, but with the cumulative-mode ascent
@@ -347,7 +358,7 @@ class _Trained(Agent):
             self.reward_ascent_steps,
             REWARD_ASCENT_LEARNING_RATE,
             self.reward_ascent_starts,
-            REWARD_ASCENT_RAW_SAMPLES,
+            raw_samples,
             exploration,
         )
 
@@ -359,14 +370,15 @@ class _Trained(Agent):
         remaining = jnp.maximum(horizon - 1 - t, 0) / (horizon - 1)
         return self.exploration_bonus * remaining
 
-    @functools.partial(jax.jit, static_argnums=(0, 1, 2))
-    def _plan_box(self, config: SMCConfig, best_found: bool, key, hyper):
-        return self._box_action(config, best_found, key, hyper)
+    @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
+    def _plan_box(self, config: SMCConfig, best_found: bool, raw_samples: int, key, hyper):
+        return self._box_action(config, best_found, raw_samples, key, hyper)
 
-    @functools.partial(jax.jit, static_argnums=(0, 1, 2))
-    def _plan_boxes(self, config: SMCConfig, best_found: bool, keys, hypers):
+    @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
+    def _plan_boxes(self, config: SMCConfig, best_found: bool, raw_samples: int, keys, hypers):
         """``_plan_box`` vmapped over campaigns: one compiled search for a merged batch."""
-        return jax.vmap(functools.partial(self._box_action, config, best_found))(keys, hypers)
+        search = functools.partial(self._box_action, config, best_found, raw_samples)
+        return jax.vmap(search)(keys, hypers)
 
     @functools.partial(jax.jit, static_argnums=(0, 1))
     def _plan_pool(self, config: SMCConfig, pool, free, key, hyper):
@@ -394,14 +406,13 @@ class _Trained(Agent):
         a lone ``propose`` plans."""
         plans = [self._plan(request) for request in requests]
         box = [p for p in plans if not p.request.space.is_pool]
-        by_search: dict[tuple[SMCConfig, bool], list[_Plan]] = {}
+        by_search: dict[tuple[SMCConfig, bool, int], list[_Plan]] = {}
         for plan in box:
-            by_search.setdefault((plan.config, plan.best_found), []).append(plan)
-        for (config, best_found), group in by_search.items():
+            by_search.setdefault((plan.config, plan.best_found, plan.raw_samples), []).append(plan)
+        for search, group in by_search.items():
             hypers = padded_to_power_of_two([p.hyper for p in group])
             actions = self._plan_boxes(
-                config,
-                best_found,
+                *search,
                 jnp.stack(padded_to_power_of_two([p.first_choose_key for p in group])),
                 jax.tree.map(lambda *x: np.stack(x), *hypers),  # host arrays: one transfer
             )
@@ -420,7 +431,13 @@ class _Trained(Agent):
             hyper = self._fantasise_all(hyper, actions, live, fantasy_key)
         config = smc_config(budget, self.planner_default)
         best_found = bool(hyper.features.best_found > 0)
-        return _Plan(request, config, best_found, hyper, plan_key, choose_keys, fantasy_keys, first)
+        raw_samples = (
+            REWARD_ASCENT_RAW_SAMPLES[space.frame_dim] if self.family.action_kind == "box" else 0
+        )
+        return _Plan(
+            request, config, best_found, hyper, plan_key, choose_keys, fantasy_keys, first,
+            raw_samples,
+        )  # fmt: skip
 
     def _finish(self, plan: _Plan) -> Proposal:
         """The whole batch: each item is planned after the ones before it are fantasised."""
@@ -433,7 +450,9 @@ class _Trained(Agent):
         for slot in range(count):
             action = plan.first_action if slot == 0 else None
             if action is None:
-                action = self._plan_box(plan.config, plan.best_found, plan.choose_keys[slot], hyper)
+                action = self._plan_box(
+                    plan.config, plan.best_found, plan.raw_samples, plan.choose_keys[slot], hyper
+                )
             points.append(self.frame_point(space, np.asarray(action)))
             if slot + 1 < count:  # the last item's outcome conditions nothing
                 hyper = self._fantasise(
@@ -537,7 +556,7 @@ class VariBAsEDAgent(_Trained):
     reward_ascent_steps = 30
     # best_found mode's reward sums to the best value found by the horizon. Against the pick
     # alone (seeds 4242 and 1000003, 128 tasks per cell, paired 99% BCa intervals), 4 starts
-    # (the best of REWARD_ASCENT_RAW_SAMPLES) lowered the mean final simple regret (T = 20)
+    # (the best of 128 uniform points) lowered the mean final simple regret (T = 20)
     # in all 12 cells, significantly in 8: fourier D=1 (0.045 to 1.7e-5), gp D=1 (0.018 to
     # 1.6e-5) and fourier D=4 (0.34 to 0.29) on both seeds, gp D=2 (0.36 to 0.23) and gp D=4
     # (1.34 to 1.15) on one. They cost the middle of the campaign at D <= 2: the median

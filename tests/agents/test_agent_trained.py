@@ -285,22 +285,23 @@ def test_bandit_belief_tracks_successes(bandit_agent):
 def test_merged_proposals_equal_lone_ones(continuous_agent, searching_agent, ascent):
     """``propose_many`` (one vmapped search for every campaign's first item) returns what
     each campaign's own ``propose`` returns, batches and pending experiments included, with
-    or without the ascent of either reward mode."""
+    or without the ascent of either reward mode, for campaigns of different dimensions (whose
+    ascents score different numbers of uniform points)."""
     from agents.base import ProposalRequest
     from agents.trained.varibased import REWARD_ASCENT_LEARNING_RATE
 
     agent = searching_agent if ascent == "none" else continuous_agent
     reward = "cumulative" if ascent == "cumulative" else "best_found"
-    space = DesignSpace.build(
-        [{"name": f"x{i}", "type": "continuous", "low": 0.0, "high": 1.0} for i in range(2)]
-    )
     rng = np.random.default_rng(0)
     requests = []
-    for c in range(3):
+    for c, dims in enumerate((2, 4, 2)):
+        space = DesignSpace.build(
+            [{"name": f"x{i}", "type": "continuous", "low": 0.0, "high": 1.0} for i in range(dims)]
+        )
         belief = agent.init_belief(space, seed=c, reward=reward)
         for _ in range(c + 1):
-            belief = agent.update(space, belief, rng.uniform(size=2), float(rng.normal()))
-        pending = rng.uniform(size=(1, 2)) if c == 1 else np.zeros((0, 2))
+            belief = agent.update(space, belief, rng.uniform(size=dims), float(rng.normal()))
+        pending = rng.uniform(size=(1, dims)) if c == 1 else np.zeros((0, dims))
         count = 2 if c == 2 else 1
         requests.append(
             ProposalRequest(space, belief, pending, count, SMALL, jax.random.key(10 + c))
@@ -313,7 +314,7 @@ def test_merged_proposals_equal_lone_ones(continuous_agent, searching_agent, asc
     tolerance = 1e-4 if ascent == "none" else 2 * REWARD_ASCENT_LEARNING_RATE
     for request, proposal in zip(requests, merged, strict=True):
         alone = agent.propose(*request)
-        assert proposal.points.shape == (request.count, 2)
+        assert proposal.points.shape == (request.count, request.space.frame_dim)
         np.testing.assert_allclose(proposal.points, alone.points, atol=tolerance)
 
 
