@@ -23,6 +23,7 @@ rewards are computed in those units:
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Any, Literal, NamedTuple
 
@@ -170,6 +171,8 @@ class TaskFamily:
         }
 
 
+# Compiled whole: op by op, the GP prior's task draws took seconds per family built.
+@functools.partial(jax.jit, static_argnames=("env", "tasks", "points"))
 def _outcome_statistics(env: Any, key: jax.Array, tasks: int = 256, points: int = 64):
     """Mean and std of the outcome of uniform designs over tasks of the prior."""
     task_keys, point_keys = jax.random.split(key)
@@ -178,7 +181,7 @@ def _outcome_statistics(env: Any, key: jax.Array, tasks: int = 256, points: int 
     x = jax.random.uniform(point_keys, (tasks, points, dims))
     value = fourier_module.value if isinstance(env, simulators.Fourier) else gp_module.value
     y = jax.vmap(lambda task, xs: jax.vmap(value, (None, 0))(task, xs))(batch, x)
-    return float(jnp.mean(y)), float(jnp.std(y))
+    return jnp.mean(y), jnp.std(y)
 
 
 def continuous_family(
@@ -193,7 +196,7 @@ def continuous_family(
     for prior in priors:
         for d in dims:
             env = simulators.make(prior, dims=d, horizon=horizon)
-            mean, std = _outcome_statistics(env, jax.random.key(d))
+            mean, std = map(float, _outcome_statistics(env, jax.random.key(d)))
             groups.append(Group(prior, d, env, mean, std))
     return TaskFamily(
         "continuous", "box", max(dims), horizon, "gaussian", tuple(groups), reward_modes, incumbent
