@@ -154,20 +154,47 @@ def test_the_conditioned_predictive_interpolates_the_remembered_observations(con
     hyper = agent._hyper(belief)
     memory = hyper.carry.memory
     measured = int(memory.count)
-    predictive = jax.vmap(agent.planning.corrected_outcome(agent.params, hyper))
-    at_data = predictive(memory.actions[:measured])
+    predictive = _predictive_fn(agent)
+    at_data = predictive(agent.params, hyper, memory.actions[:measured])
     np.testing.assert_allclose(at_data.mean, memory.outcomes[:measured], atol=0.05)
-    far = predictive(jnp.asarray(agent.action_vector(space, np.array([[0.0, 1.0], [1.0, 0.0]]))))
+    far = predictive(
+        agent.params, hyper, agent.action_vector(space, np.array([[0.0, 1.0], [1.0, 0.0]]))
+    )
     assert float(jnp.exp(at_data.log_std).max()) < 0.5 * float(jnp.exp(far.log_std).min())
+
+
+# The planning model's functions compiled whole for the checks below: dispatched op by op,
+# the residual GP's solves took some 20 s per test on two cores.
+@functools.cache
+def _predictive_fn(agent):
+    """The predictive conditioned on the remembered observations at frame actions [N, A]."""
+    return jax.jit(
+        lambda params, hyper, actions: jax.vmap(agent.planning.corrected_outcome(params, hyper))(
+            actions
+        )
+    )
+
+
+@functools.cache
+def _acquisition_fn(agent):
+    def acquisition(params, hyper, action, bonus):
+        dist = agent.planning.corrected_outcome(params, hyper)(action)
+        reward = agent.planning.expected_reward(dist, hyper.features)
+        return reward + bonus * jnp.exp(dist.log_std)
+
+    return jax.jit(acquisition)
+
+
+@functools.cache
+def _ascent_fn(agent):
+    return jax.jit(agent.planning.ascend_reward, static_argnums=(4, 5, 6))
 
 
 def _acquisition(agent, space, hyper, point, bonus=0.0) -> float:
     """The reward mode's immediate expected reward plus ``bonus`` stds at a frame point, on
     the predictive conditioned on the remembered observations."""
-    action = jnp.asarray(agent.action_vector(space, np.asarray(point)[: space.frame_dim]))
-    dist = agent.planning.corrected_outcome(agent.params, hyper)(action)
-    reward = agent.planning.expected_reward(dist, hyper.features)
-    return float(reward + bonus * jnp.exp(dist.log_std))
+    action = agent.action_vector(space, np.asarray(point)[: space.frame_dim])
+    return float(_acquisition_fn(agent)(agent.params, hyper, action, bonus))
 
 
 def test_a_pick_climbs_the_acquisition_of_its_reward_mode(continuous_agent, searching_agent):
@@ -200,7 +227,8 @@ def test_a_pick_climbs_the_acquisition_of_its_reward_mode(continuous_agent, sear
         assert climbed > 0, mode
 
     start = jnp.array([0.3, 0.6, 0.0, 0.0])
-    end = agent.planning.ascend_reward(agent.params, None, hyper, start, 30, 0.01)
+    ascend = _ascent_fn(agent)
+    end = ascend(agent.params, None, hyper, start, 30, 0.01)
     np.testing.assert_array_equal(end[2:], 0.0)
     assert not np.array_equal(end, start)
 
@@ -208,9 +236,7 @@ def test_a_pick_climbs_the_acquisition_of_its_reward_mode(continuous_agent, sear
     # for some draws of them it is better.
     improved = 0
     for seed in range(4):
-        wider = agent.planning.ascend_reward(
-            agent.params, jax.random.key(seed), hyper, start, 30, 0.01, starts=4
-        )
+        wider = ascend(agent.params, jax.random.key(seed), hyper, start, 30, 0.01, 4)
         np.testing.assert_array_equal(wider[2:], 0.0)
         gain = _acquisition(agent, space, hyper, wider) - _acquisition(agent, space, hyper, end)
         assert gain >= -1e-6
@@ -242,7 +268,7 @@ def test_pool_atoms_mix_the_policy_density_with_a_uniform_draw(continuous_agent)
     free = np.ones(12, bool)
     free[[1, 4]] = False
     params = (agent.params, agent.action_vector(space, space.pool), free)
-    log_prior = jax.vmap(agent.pool_model.log_prior, (None, None, 0))
+    log_prior = jax.jit(jax.vmap(agent.pool_model.log_prior, (None, None, 0)))
     probs = np.exp(np.asarray(log_prior(params, hyper, jnp.arange(12))))
     assert agent.uniform_share > 0
     assert probs[~free].sum() == 0.0
@@ -401,6 +427,18 @@ def test_training_in_the_hosted_frame_sees_what_the_hosted_agent_sees(continuous
         query_outcome=np.zeros((horizon, 0), np.float32),
     )
     alg = VariBAsED(agent.net.config, agent.family, preset("varibased", 8, 2)[1], table)
+
+    @jax.jit  # one program for every step: op by op it took tens of seconds
+    def training_beliefs(n, padded_actions, padded_outcomes):
+        history = (padded_actions, padded_outcomes, n)
+        hosted = hosted_hyper(agent.planning, agent.params, table, start, history)
+        seen = alg.reframed(window, n)
+        _, beliefs = agent.net.apply(
+            agent.params, start.carry, seen.input_action, seen.input_outcome, seen.features,
+            seen.reset, method="encode",
+        )  # fmt: skip
+        return hosted.belief.mean, beliefs.mean[n], hosted.features.best
+
     belief = agent.init_belief(space, 0, mode)
     for n in range(1, steps):
         x = actions[n - 1, :dims]
@@ -408,12 +446,7 @@ def test_training_in_the_hosted_frame_sees_what_the_hosted_agent_sees(continuous
         belief = agent.update(space, belief, x, y)
         padded = np.zeros_like(actions), np.zeros(horizon, np.float32)
         padded[0][horizon - n :], padded[1][horizon - n :] = actions[:n], standardised[:n]
-        hosted = hosted_hyper(agent.planning, agent.params, table, start, (*padded, n))
-        seen = alg.reframed(window, n)
-        _, beliefs = agent.net.apply(
-            agent.params, start.carry, seen.input_action, seen.input_outcome, seen.features,
-            seen.reset, method="encode",
-        )  # fmt: skip
-        for mean in (hosted.belief.mean, beliefs.mean[n]):
+        hosted_mean, trained_mean, hosted_best = training_beliefs(n, *padded)
+        for mean in (hosted_mean, trained_mean):
             np.testing.assert_allclose(mean, belief["mean"], rtol=1e-3, atol=1e-4)
-        np.testing.assert_allclose(hosted.features.best, belief["best"], rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(hosted_best, belief["best"], rtol=1e-4, atol=1e-5)

@@ -293,7 +293,7 @@ def test_decision_adds_up_atoms_that_repeat_an_arm():
     arms = BeliefPlanning(None, bandit_family(arms=(2, 3), horizon=10))
     atoms, probs = jnp.array([0, 1, 1]), jnp.array([0.4, 0.3, 0.3])
     assert int(arms.decision(atoms, probs)) == 1
-    box = BeliefPlanning(None, continuous_family())
+    box = BeliefPlanning(None, continuous_family(priors=("fourier",), dims=(4,)))
     points = jnp.array([[0.1, 0.2, 0.3, 0.4], [0.9, 0.8, 0.7, 0.6]])
     np.testing.assert_array_equal(box.decision(points, jnp.array([0.3, 0.7])), points[1])
 
@@ -361,7 +361,8 @@ def test_training_in_the_hosted_frame_needs_whole_tasks_and_caps_later_outcomes(
         assert all(np.isfinite(np.asarray(m)) for m in metrics)
     window = jax.tree.map(lambda x: x[0, :6], state.buffer.data)
     tie = window._replace(outcome=jnp.array([0.5, 0.5 + 1e-4, 3.0, 0.0, 0.0, 0.0]))
-    seen = alg.reframed(tie, 2)
+    reframed = jax.jit(alg.reframed)  # one program for the windows below, not op by op
+    seen = reframed(tie, 2)
     assert float(seen.outcome[2]) == whole.frame_target_limit
     assert float(seen.input_outcome[3]) == whole.frame_target_limit  # what a later step reads
     # the value targets: Monte-Carlo returns in the frame, in cumulative mode mixed half
@@ -371,7 +372,7 @@ def test_training_in_the_hosted_frame_needs_whole_tasks_and_caps_later_outcomes(
     for mode in ("cumulative", "best_found"):
         features = window.features.at[:, 2].set(float(mode == "best_found"))
         mode_window = spread._replace(features=features, planner_value=jnp.full(6, 2.0))
-        seen = alg.reframed(mode_window, 2)
+        seen = reframed(mode_window, 2)
         if mode == "best_found":  # the improvements telescope to the best outcome
             expected = max(0.0, float(jnp.max(seen.outcome)))
         else:
@@ -389,14 +390,16 @@ def test_queries_measure_uniform_designs_of_each_streams_task_and_enter_the_elbo
     net = NetworkConfig(family.action_kind, family.action_dim, family.state_dim, **TINY_NET)
     alg = VariBAsED(net, family, dataclasses.replace(TINY, query_points=5))
     state = alg.init(jax.random.key(0))
-    actions, outcomes = alg._queries(jax.random.key(1), state.streams)
+    actions, outcomes = jax.jit(alg._queries)(jax.random.key(1), state.streams)
     assert actions.shape == (alg.num_envs, 5, 2) and outcomes.shape == (alg.num_envs, 5)
     n = TINY.envs_per_group
     for g, group in enumerate(family.groups):
         rows = slice(g * n, (g + 1) * n)
         box = np.asarray(actions[rows])
         assert np.all(box[..., group.size :] == 0) and np.all((box >= 0) & (box < 1))
-        value = jax.vmap(jax.vmap(group.mean_outcome, (None, 0)))(state.streams.tasks[g], box)
+        value = jax.jit(jax.vmap(jax.vmap(group.mean_outcome, (None, 0))))(
+            state.streams.tasks[g], box
+        )
         expected = np.asarray(standardise(group, value))
         np.testing.assert_allclose(outcomes[rows], expected, rtol=1e-5, atol=1e-5)
     for _ in range(3):

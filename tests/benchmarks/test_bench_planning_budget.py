@@ -62,7 +62,7 @@ def test_the_uniform_share_is_played_recorded_and_checked(checkpoint, tmp_path):
 
     assert not np.array_equal(regrets(0.0), regrets(0.9))
     out = tmp_path / "budgets.json"
-    argv = [str(checkpoint), "--budgets", "2x1", "--tasks", "2"]
+    argv = [str(checkpoint), "--budgets", "4x1", "--tasks", "2"]  # the default's row alone
     planning_budget.main([*argv, "--uniform-share", "0.5", "--json", str(out)])
     assert json.loads(out.read_text())["uniform_share"] == 0.5
     with pytest.raises(SystemExit):
