@@ -1,8 +1,20 @@
 """Suite-wide settings: JAX on the CPU, 64-bit off, deterministic hypothesis profile."""
 
+import atexit
 import os
+import shutil
+import tempfile
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# One compilation cache on disk for the run, shared with the server processes the tests
+# start: a program compiled once (1-3 s each on two cores) is read back in every later
+# module (``jax.clear_caches`` below drops the in-memory copies) and in every server that
+# compiles it again. A fresh folder per run, so every run compiles what it runs once.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    _compilation_cache = tempfile.mkdtemp(prefix="basil-jax-cache-")
+    atexit.register(shutil.rmtree, _compilation_cache, ignore_errors=True)
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _compilation_cache
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.1")
 # No warm-up compile of every hosted agent at each app start, in process or in a server
 # process: on two cores it competed with the tests for a core for tens of seconds per start,
 # and a stopping app waited for it. ``test_svc_executor`` runs the warm-up itself.
