@@ -14,7 +14,7 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     _compilation_cache = tempfile.mkdtemp(prefix="basil-jax-cache-")
     atexit.register(shutil.rmtree, _compilation_cache, ignore_errors=True)
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _compilation_cache
-    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.1")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.1")
 # No warm-up compile of every hosted agent at each app start, in process or in a server
 # process: on two cores it competed with the tests for a core for tens of seconds per start,
 # and a stopping app waited for it. ``test_svc_executor`` runs the warm-up itself.
