@@ -103,7 +103,24 @@ class _Plan:
     fantasy_keys: jax.Array  # [count] and its fantasised outcome
     first_choose_key: jax.Array  # choose_keys[0]
     raw_samples: int  # REWARD_ASCENT_RAW_SAMPLES of the campaign's dimension
+    opening: np.ndarray  # [k, frame_dim] the batch's first k points, from ``opening_pair``
     first_action: np.ndarray | None = None
+
+
+def opening_pair(space: DesignSpace, earlier: np.ndarray, count: int, key: jax.Array):
+    """The opening pair's points among the next ``count`` of a box campaign that has run or
+    holds pending the frame points ``earlier`` [n, frame_dim]: a uniform point (drawn with
+    ``key``), then its antipode in the unit cube (every coordinate moved by a half, modulo
+    1); none once the campaign has two points. [k, frame_dim], k = min(count, 2 - n).
+
+    Why: the network sees the first outcome in a frame that outcome itself fixes, so without
+    an opening every campaign's first two experiments were the same two points, both at the
+    edge of the cube (x = 0.03 and then 1.0 in one dimension: one point twice over for the
+    periodic ``fourier`` prior). The GP agents open with two scrambled Sobol points, which
+    are such a pair."""
+    first = earlier[0] if len(earlier) else np.asarray(jax.random.uniform(key, (space.frame_dim,)))
+    pair = space.project(np.stack([first, (first + 0.5) % 1.0]))
+    return pair[len(earlier) : len(earlier) + count]
 
 
 @functools.partial(jax.jit, static_argnums=1)
@@ -169,6 +186,10 @@ class _Trained(Agent):
     # The cumulative-mode ascent's first bonus per predictive std (``_exploration``); 0: no
     # ascent in cumulative mode.
     exploration_bonus: ClassVar[float] = 0.0
+    # Whether a box campaign opens with a pair of points (``opening_pair``) instead of two
+    # searches. The first point is read from the campaign's history, which the agent keeps
+    # where it standardises on the campaign's data (``outcome_scale``).
+    opens_with_pair: ClassVar[bool] = False
 
     def __init__(self, directory: Path = CHECKPOINTS, prior: str | None = None):
         weights, card_path = checkpoint_paths(self.checkpoint, Path(directory))
@@ -405,7 +426,7 @@ class _Trained(Agent):
         for a few sizes); each campaign's keys are its own, so a merged proposal is the one
         a lone ``propose`` plans."""
         plans = [self._plan(request) for request in requests]
-        box = [p for p in plans if not p.request.space.is_pool]
+        box = [p for p in plans if not p.request.space.is_pool and not len(p.opening)]
         by_search: dict[tuple[SMCConfig, bool, int], list[_Plan]] = {}
         for plan in box:
             by_search.setdefault((plan.config, plan.best_found, plan.raw_samples), []).append(plan)
@@ -431,12 +452,15 @@ class _Trained(Agent):
             hyper = self._fantasise_all(hyper, actions, live, fantasy_key)
         config = smc_config(budget, self.planner_default)
         best_found = bool(hyper.features.best_found > 0)
-        raw_samples = (
-            REWARD_ASCENT_RAW_SAMPLES[space.frame_dim] if self.family.action_kind == "box" else 0
-        )
+        box = self.family.action_kind == "box" and not space.is_pool
+        raw_samples = REWARD_ASCENT_RAW_SAMPLES[space.frame_dim] if box else 0
+        opening = np.zeros((0, space.frame_dim))
+        if box and self.opens_with_pair and self.scaling.enabled:
+            run = np.asarray(belief[outcome_scale.HISTORY_KEYS[0]])[:, : space.frame_dim]
+            opening = opening_pair(space, np.concatenate([run, pending]), count, choose_keys[0])
         return _Plan(
             request, config, best_found, hyper, plan_key, choose_keys, fantasy_keys, first,
-            raw_samples,
+            raw_samples, opening,
         )  # fmt: skip
 
     def _finish(self, plan: _Plan) -> Proposal:
@@ -449,7 +473,9 @@ class _Trained(Agent):
         points = []
         for slot in range(count):
             action = plan.first_action if slot == 0 else None
-            if action is None:
+            if slot < len(plan.opening):
+                action = plan.opening[slot]
+            elif action is None:
                 action = self._plan_box(
                     plan.config, plan.best_found, plan.raw_samples, plan.choose_keys[slot], hyper
                 )
@@ -554,6 +580,18 @@ class VariBAsEDAgent(_Trained):
     # and D=2 of seed 1000003 and in no cell rising significantly. Also starting from the
     # incumbent (best of two ends) raised the T = 10 median at gp D=2 to 0.53 (seed 4242).
     reward_ascent_steps = 30
+    # Against two searches (seeds 4242 and 1000003, 128 tasks per cell, 256 paired per cell,
+    # 99% BCa intervals), opening with the pair lowered the mean cumulative regret in all 12
+    # cells. Cumulative mode: fourier D=1 6.54 to 5.18, D=2 8.18 to 7.36, D=4 10.87 to 10.03;
+    # gp D=1 5.01 to 4.54, D=2 16.60 to 15.34, D=4 41.10 to 39.25 (fourier D=1 and D=4
+    # significant). best_found mode: fourier 7.08 to 6.83, 11.72 to 10.33, 13.85 to 13.29;
+    # gp 7.06 to 6.58, 21.18 to 20.37, 50.24 to 49.21 (fourier D=2 and gp D=1 significant).
+    # Its median simple regret at T = 10 fell in 11 of the 12 seed-cells (fourier D=2 0.205
+    # to 0.048 and 0.107 to 0.080, gp D=4 1.79 to 1.51) and rose in gp D=2 on seed 4242 (0.158
+    # to 0.248; 0.197 to 0.126 on the other). Without it, a 1-D campaign opened at x = 0.03
+    # and 1.0, the same point of a periodic fourier task, and 27% of them then settled on a
+    # local optimum without measuring the middle of the interval.
+    opens_with_pair = True
     # best_found mode's reward sums to the best value found by the horizon. Against the pick
     # alone (seeds 4242 and 1000003, 128 tasks per cell, paired 99% BCa intervals), 4 starts
     # (the best of 128 uniform points) lowered the mean final simple regret (T = 20)

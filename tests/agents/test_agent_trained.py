@@ -15,6 +15,7 @@ from agents.trained.varibased import (
     VariBAsEDAgent,
     VariBAsEDBanditAgent,
     available,
+    opening_pair,
 )
 from agents.training.acting import hosted_hyper
 from agents.training.train import frame_reference_table, preset
@@ -114,6 +115,33 @@ def test_a_request_without_a_budget_plans_with_the_model_cards(searching_agent):
 
     np.testing.assert_array_equal(points(PlanningBudget()), points(card))
     assert not np.array_equal(points(PlanningBudget()), points(other))
+
+
+def test_a_box_campaign_opens_with_a_point_and_its_antipode(continuous_agent):
+    """A fresh box campaign's first two experiments are a uniform point and the point half
+    the cube away in every coordinate: asked for one at a time, as one batch, or with the
+    first pending. Once two are run or pending the planner proposes."""
+    agent = continuous_agent
+    space = DesignSpace.build(
+        [{"name": f"x{i}", "type": "continuous", "low": -1.0, "high": 2.0} for i in range(2)]
+    )
+    nothing = np.zeros((0, 2))
+    for mode in ("cumulative", "best_found"):
+        belief = agent.init_belief(space, 0, mode)
+        firsts = []
+        for seed in range(3):
+            pair = agent.propose(space, belief, nothing, 2, SMALL, jax.random.key(seed)).points
+            np.testing.assert_allclose(pair[1], (pair[0] + 0.5) % 1.0, atol=1e-6)
+            first = agent.propose(space, belief, nothing, 1, SMALL, jax.random.key(seed)).points
+            beside = agent.propose(space, belief, first, 1, SMALL, jax.random.key(seed)).points
+            np.testing.assert_allclose(beside[0], (first[0] + 0.5) % 1.0, atol=1e-6)
+            ran = agent.update(space, belief, first[0], 0.3)
+            second = agent.propose(space, ran, nothing, 1, SMALL, jax.random.key(seed)).points
+            np.testing.assert_array_equal(second, beside)
+            firsts.append(first[0])
+        assert len({tuple(f) for f in firsts}) == 3  # a uniform draw per key
+    done = np.stack([first[0], second[0]])
+    assert opening_pair(space, done, 2, jax.random.key(0)).shape == (0, 2)
 
 
 def test_batches_with_pending_experiments_and_pools(continuous_agent):
@@ -325,7 +353,7 @@ def test_merged_proposals_equal_lone_ones(continuous_agent, searching_agent, asc
             [{"name": f"x{i}", "type": "continuous", "low": 0.0, "high": 1.0} for i in range(dims)]
         )
         belief = agent.init_belief(space, seed=c, reward=reward)
-        for _ in range(c + 1):
+        for _ in range(c + 2):  # past the opening pair: every campaign searches
             belief = agent.update(space, belief, rng.uniform(size=dims), float(rng.normal()))
         pending = rng.uniform(size=(1, dims)) if c == 1 else np.zeros((0, dims))
         count = 2 if c == 2 else 1
