@@ -588,9 +588,10 @@ class VariBAsEDAgent(_Trained):
     # gp 7.06 to 6.58, 21.18 to 20.37, 50.24 to 49.21 (fourier D=2 and gp D=1 significant).
     # Its median simple regret at T = 10 fell in 11 of the 12 seed-cells (fourier D=2 0.205
     # to 0.048 and 0.107 to 0.080, gp D=4 1.79 to 1.51) and rose in gp D=2 on seed 4242 (0.158
-    # to 0.248; 0.197 to 0.126 on the other). Without it, a 1-D campaign opened at x = 0.03
-    # and 1.0, the same point of a periodic fourier task, and 27% of them then settled on a
-    # local optimum without measuring the middle of the interval.
+    # to 0.248; 0.197 to 0.126 on the other). Without it, every 1-D campaign opened at x =
+    # 0.03 and 1.0, the same point of a periodic fourier task; on seed 4242 in cumulative
+    # mode 35 of 128 ended over 0.05 from the optimum, and the 8 worst never measured the
+    # middle of the interval.
     opens_with_pair = True
     # best_found mode's reward sums to the best value found by the horizon. Against the pick
     # alone (seeds 4242 and 1000003, 128 tasks per cell, paired 99% BCa intervals), 4 starts
